@@ -1,0 +1,83 @@
+"""Image input: any file, PIL image or array becomes an RGB uint8 array, or a clear error."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from spom.errors import SpomError
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff"}
+
+
+def is_image_file(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES
+
+
+def _pil_to_rgb(img: Image.Image, name: str) -> np.ndarray:
+    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+        # 16-bit (or 32-bit int) grayscale: scale the full range down to 8 bits.
+        a = np.asarray(img, dtype=np.float64)
+        top = 65535.0 if a.max() > 255 else 255.0
+        a = np.clip(a / top * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return np.repeat(a[:, :, None], 3, axis=2)
+    if img.mode == "F":
+        return array_to_rgb(np.asarray(img), name)
+    if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
+        # Composite transparent pixels on white rather than on arbitrary colour data.
+        img = img.convert("RGBA")
+        white = Image.new("RGBA", img.size, (255, 255, 255, 255))
+        img = Image.alpha_composite(white, img)
+    return np.asarray(img.convert("RGB"), dtype=np.uint8).copy()
+
+
+def array_to_rgb(a: np.ndarray, name: str = "array") -> np.ndarray:
+    """HxW, HxWx1, HxWx3 or HxWx4 of uint8, uint16 or float in [0, 1] → HxWx3 uint8."""
+    a = np.asarray(a)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4) or a.shape[0] < 1 or a.shape[1] < 1:
+        raise SpomError(f"{name}: expected an image array HxW, HxWx3 or HxWx4, got shape {a.shape}")
+    if a.dtype == np.uint16:
+        a = (a.astype(np.float64) / 65535.0 * 255.0 + 0.5).astype(np.uint8)
+    elif np.issubdtype(a.dtype, np.floating):
+        if not np.isfinite(a).all():
+            raise SpomError(f"{name}: image array holds NaN or infinite values")
+        a = (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    elif a.dtype != np.uint8:
+        raise SpomError(f"{name}: unsupported image dtype {a.dtype}")
+    if a.shape[2] == 4:
+        alpha = a[:, :, 3:4].astype(np.float64) / 255.0
+        a = (a[:, :, :3] * alpha + 255.0 * (1.0 - alpha) + 0.5).astype(np.uint8)
+    return np.ascontiguousarray(a)
+
+
+def load_rgb(image, name: str | None = None) -> np.ndarray:
+    """A path, PIL image or numpy array → HxWx3 uint8. Raises SpomError naming the input."""
+    if isinstance(image, np.ndarray):
+        return array_to_rgb(image, name or "array")
+    if isinstance(image, Image.Image):
+        return _pil_to_rgb(image, name or "PIL image")
+    path = Path(image)
+    name = name or str(path)
+    if not path.exists():
+        raise SpomError(f"{name}: image file not found")
+    if path.is_dir():
+        raise SpomError(f"{name}: is a folder, not an image file")
+    if path.stat().st_size == 0:
+        raise SpomError(f"{name}: image file is empty")
+    try:
+        with Image.open(path) as img:
+            img.load()
+            return _pil_to_rgb(img, name)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise SpomError(f"{name}: not a readable image ({e})") from None
+
+
+def save_jpeg(rgb: np.ndarray, path: Path, quality: int = 95) -> None:
+    """Deterministic JPEG write (same pixels → same bytes)."""
+    Image.fromarray(rgb).save(path, format="JPEG", quality=quality)

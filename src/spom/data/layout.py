@@ -1,0 +1,206 @@
+"""The public on-disk layouts, read unchanged and written the same way (DESIGN.md §3).
+
+SP-RT-1: <root>/info.json + <root>/{train,valid,test}/episode<N>/ with exactly two images
+(sorted names: before, after). SP-HSR: <root>/hsr_info.json + <root>/hsr_data/hsr_episode<N>/.
+An episode folder may also hold a frames/ subfolder (evenly spaced video frames).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from PIL import Image
+
+from spom.atomic import atomic_write_json
+from spom.data.episode import Episode
+from spom.data.images import is_image_file, save_jpeg
+from spom.errors import SpomError
+
+SPLITS = ("train", "valid", "test")
+
+
+def _episode_sort_key(name: str):
+    m = re.search(r"(\d+)$", name)
+    return (int(m.group(1)) if m else -1, name)
+
+
+@dataclass
+class Dataset:
+    root: Path
+    layout: str  # "sp-rt-1" or "sp-hsr"
+    splits: dict[str, list[Episode]]
+    problems: list[str] = field(default_factory=list)  # "episode12: not exactly two images (3)"
+
+    def split(self, name: str) -> list[Episode]:
+        if name not in self.splits:
+            have = ", ".join(self.splits) or "none"
+            raise SpomError(f"{self.root}: dataset has no '{name}' split (found: {have})")
+        return self.splits[name]
+
+    def all_episodes(self) -> list[Episode]:
+        return [e for eps in self.splits.values() for e in eps]
+
+
+def _read_info(path: Path) -> dict:
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SpomError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(info, dict):
+        raise SpomError(f"{path}: expected an object mapping episode names to entries")
+    return info
+
+
+def _check_image(path: Path) -> str | None:
+    try:
+        with Image.open(path) as img:
+            img.verify()
+    except Exception as e:  # PIL raises many types for corrupt files
+        return f"unreadable image {path.name} ({type(e).__name__})"
+    return None
+
+
+def _load_episode(name: str, folder: Path, entry, split: str) -> tuple[Episode | None, str | None]:
+    if not isinstance(entry, dict):
+        return None, "info entry is not an object"
+    text = entry.get("description")
+    if not isinstance(text, str) or not text.strip():
+        return None, "missing or empty 'description'"
+    label = entry.get("succeeded")
+    if label is not None and not isinstance(label, bool):
+        return None, f"'succeeded' is not a boolean ({label!r})"
+    images = sorted(p for p in folder.iterdir() if is_image_file(p))
+    if len(images) != 2:
+        return None, f"not exactly two images ({len(images)})"
+    for p in images:
+        bad = _check_image(p)
+        if bad:
+            return None, bad
+    frames_dir = folder / "frames"
+    frames = sorted(p for p in frames_dir.iterdir() if is_image_file(p)) if frames_dir.is_dir() else []
+    extra = {k: v for k, v in entry.items() if k not in ("description", "succeeded")}
+    return Episode(name, text, images[0], images[1], label, split, extra, frames), None
+
+
+def read_dataset(root, strict: bool = False) -> Dataset:
+    """Read an SP-RT-1 or SP-HSR folder. Malformed episodes are skipped and listed in
+    `problems` (by episode name); with strict=True the first one is an error."""
+    root = Path(root)
+    if not root.is_dir():
+        raise SpomError(f"{root}: dataset folder not found")
+    if (root / "info.json").is_file():
+        layout, info_path, folders = "sp-rt-1", root / "info.json", {s: root / s for s in SPLITS}
+    elif (root / "hsr_info.json").is_file():
+        layout, info_path, folders = "sp-hsr", root / "hsr_info.json", {"test": root / "hsr_data"}
+    else:
+        raise SpomError(f"{root}: no info.json (SP-RT-1 layout) or hsr_info.json (SP-HSR layout)")
+    info = _read_info(info_path)
+    problems: list[str] = []
+    splits: dict[str, list[Episode]] = {}
+    seen: set[str] = set()
+    for split, folder in folders.items():
+        if not folder.is_dir():
+            continue
+        eps = []
+        for d in sorted((p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")),
+                        key=lambda p: _episode_sort_key(p.name)):
+            seen.add(d.name)
+            if d.name not in info:
+                problems.append(f"{d.name}: folder has no entry in {info_path.name}")
+                continue
+            ep, why = _load_episode(d.name, d, info[d.name], split)
+            if why:
+                problems.append(f"{d.name}: {why}")
+            else:
+                eps.append(ep)
+        splits[split] = eps
+    for name in sorted(set(info) - seen, key=_episode_sort_key):
+        problems.append(f"{name}: entry in {info_path.name} has no episode folder")
+    if strict and problems:
+        raise SpomError(f"{root}: malformed dataset: {problems[0]}" +
+                        (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+    return Dataset(root, layout, splits, problems)
+
+
+def problems_summary(ds: Dataset) -> str:
+    """'skipped 3 malformed episodes: 2 not exactly two images, 1 ...' or ''."""
+    if not ds.problems:
+        return ""
+    kinds: dict[str, int] = {}
+    for p in ds.problems:
+        why = p.split(": ", 1)[1]
+        why = re.sub(r"\s*\(.*\)$", "", why)
+        why = re.sub(r"^unreadable image .*", "unreadable image", why)
+        kinds[why] = kinds.get(why, 0) + 1
+    parts = ", ".join(f"{n} {k}" for k, n in sorted(kinds.items(), key=lambda kv: -kv[1]))
+    return f"skipped {len(ds.problems)} malformed episode(s): {parts}"
+
+
+class DatasetWriter:
+    """Writes the SP-RT-1 layout one episode at a time, resumably.
+
+    An episode's folder is written under a temp name and renamed into place, then info.json is
+    rewritten atomically; an interrupted build therefore leaves only whole episodes, and a folder
+    without an info entry (killed between the two steps) is removed on the next open.
+    """
+
+    def __init__(self, root):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.info_path = self.root / "info.json"
+        self.info: dict = _read_info(self.info_path) if self.info_path.exists() else {}
+        for split in SPLITS:
+            folder = self.root / split
+            if not folder.is_dir():
+                continue
+            for d in folder.iterdir():
+                if d.is_dir() and (d.name.startswith(".tmp-") or d.name not in self.info):
+                    shutil.rmtree(d)
+
+    def has(self, name: str) -> bool:
+        return name in self.info
+
+    def write(self, name: str, split: str, instruction: str, before, after, label: bool | None,
+              extra: dict | None = None, frames=()) -> None:
+        """before/after/frames: RGB uint8 arrays (written as JPEG) or image files (copied as is)."""
+        if split not in SPLITS:
+            raise SpomError(f"unknown split {split!r} (expected one of {', '.join(SPLITS)})")
+        final = self.root / split / name
+        tmp = self.root / split / f".tmp-{name}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+        _put_image(before, tmp / "0")
+        _put_image(after, tmp / "1")
+        if len(frames):
+            (tmp / "frames").mkdir()
+            for i, f in enumerate(frames):
+                _put_image(f, tmp / "frames" / f"{i:03d}")
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+        self.info[name] = {"description": instruction, "succeeded": label, **(extra or {})}
+        self.flush()
+
+    def flush(self) -> None:
+        ordered = dict(sorted(self.info.items(), key=lambda kv: _episode_sort_key(kv[0])))
+        atomic_write_json(self.info_path, ordered)
+
+
+def _put_image(img, stem: Path) -> None:
+    if isinstance(img, (str, Path)):
+        shutil.copyfile(img, stem.with_suffix(Path(img).suffix.lower()))
+    else:
+        save_jpeg(img, stem.with_suffix(".jpg"))
+
+
+def write_dataset(root, episodes: list[Episode]) -> None:
+    """Write episodes (with their split) in the SP-RT-1 layout; image files are copied as is."""
+    w = DatasetWriter(root)
+    for ep in episodes:
+        w.write(ep.id, ep.split or "test", ep.instruction, ep.before, ep.after, ep.label,
+                ep.extra, ep.frames)
