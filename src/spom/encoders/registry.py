@@ -1,0 +1,60 @@
+"""One interface for every frozen backbone: images or texts in, named token tensors out.
+
+    bb = create_backbone("efficientnet-lite0")
+    bb.encode([rgb, rgb])  # {"pooled": (2, 1, 1280), "grid": (2, 196, 112)}
+
+A backbone's `id` names the weights and the preprocessing, so cached features are keyed by it.
+Names are registered with @register; "hf-text:<model id or folder>" loads any Hugging Face
+BERT-family / sentence-transformers encoder through `from_pretrained`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from spom.errors import SpomError
+
+
+class Backbone:
+    id: str  # weights + preprocessing, e.g. "efficientnet-lite0/imagenet@224-bilinear-m127s128"
+    kind: str  # "image" or "text"
+    # output name → (tokens, dim); text outputs with tokens > 1 come with a "<name>_mask".
+    outputs: dict[str, tuple[int, int]]
+
+    @torch.no_grad()
+    def encode(self, batch: list) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+
+_REGISTRY: dict[str, Callable[..., Backbone]] = {}
+
+
+def register(name: str):
+    def deco(factory):
+        _REGISTRY[name] = factory
+        return factory
+
+    return deco
+
+
+def available_backbones() -> list[str]:
+    _load_builtin()
+    return sorted(_REGISTRY) + ["hf-text:<model id or folder>"]
+
+
+def _load_builtin() -> None:
+    # Importing the modules registers their backbones; no weights are loaded until create_backbone.
+    from spom.encoders import efficientnet, text  # noqa: F401
+
+
+def create_backbone(name: str) -> Backbone:
+    _load_builtin()
+    if name.startswith("hf-text:"):
+        from spom.encoders.text import HFTextEncoder
+
+        return HFTextEncoder(name.split(":", 1)[1])
+    if name not in _REGISTRY:
+        raise SpomError(f"unknown backbone {name!r} (available: {', '.join(available_backbones())})")
+    return _REGISTRY[name]()

@@ -1,0 +1,75 @@
+"""On-disk cache of frozen features, one file per (backbone id, content hash).
+
+An entry is an uncompressed .npz (a zip whose members carry CRC-32s): a truncated or corrupt
+file fails to load, is counted in `stats["corrupt"]`, and is recomputed by the caller. Writes are
+atomic (temp file + rename), so an interrupted run never leaves half an entry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from spom.atomic import atomic_write_bytes
+from spom.errors import SpomError
+
+
+def _sha(*parts: bytes) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p)
+    return h.hexdigest()
+
+
+def image_key(image) -> str:
+    """sha256 of an image file's bytes, or of an array's / PIL image's RGB pixels and shape."""
+    if isinstance(image, (str, Path)):
+        try:
+            return _sha(Path(image).read_bytes())
+        except OSError as e:
+            raise SpomError(f"{image}: cannot read image file ({e.strerror})") from None
+    from spom.data.images import load_rgb
+
+    rgb = load_rgb(image)
+    return _sha(f"rgb{rgb.shape}".encode(), rgb.tobytes())
+
+
+def text_key(text: str) -> str:
+    return _sha(b"text:", text.encode("utf-8"))
+
+
+class FeatureCache:
+    def __init__(self, root):
+        self.root = Path(root)
+        self.stats = {"hits": 0, "misses": 0, "corrupt": 0}
+
+    def _path(self, backbone_id: str, key: str) -> Path:
+        bb = hashlib.sha256(backbone_id.encode()).hexdigest()[:16]
+        return self.root / bb / key[:2] / f"{key}.npz"
+
+    def get(self, backbone_id: str, key: str) -> dict[str, np.ndarray] | None:
+        path = self._path(backbone_id, key)
+        if not path.exists():
+            self.stats["misses"] += 1
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            if arrays.pop("__backbone__").tobytes().decode() != backbone_id:
+                raise ValueError("backbone id mismatch")
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            self.stats["corrupt"] += 1
+            path.unlink(missing_ok=True)
+            return None
+        self.stats["hits"] += 1
+        return arrays
+
+    def put(self, backbone_id: str, key: str, arrays: dict[str, np.ndarray]) -> None:
+        buf = io.BytesIO()
+        tag = np.frombuffer(backbone_id.encode(), dtype=np.uint8)
+        np.savez(buf, __backbone__=tag, **arrays)
+        atomic_write_bytes(self._path(backbone_id, key), buf.getvalue())

@@ -1,0 +1,1 @@
+"""The Contrastive λ-Representation Decoder and its presets."""

@@ -1,0 +1,90 @@
+"""Contrastive λ-Repformer's decoder, as configured in the public code (DESIGN.md §1).
+
+    h_diff  = Transformer_1(src = λ(before), tgt = λ(after))   # cross-attention after → before
+    h_align = Transformer_2(src = language,  tgt = h_diff)     # cross-attention diff → language
+    p       = softmax(head(attention_pool(h_align)))
+
+Every feature source has its own Linear to d_model. Inputs are the dicts of a FeatureTable.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from spom.model.config import VARIANTS, DecoderConfig
+from spom.errors import SpomError
+
+
+def _key(source: str) -> str:
+    return source.replace(".", "_").replace(":", "__")  # ModuleDict keys cannot hold dots
+
+
+class AttentionPool(nn.Module):
+    def __init__(self, d: int):
+        super().__init__()
+        self.score = nn.Linear(d, 1)
+
+    def forward(self, h: torch.Tensor, pad: torch.Tensor | None = None) -> torch.Tensor:
+        s = self.score(h).squeeze(-1)
+        if pad is not None:
+            s = s.masked_fill(pad, float("-inf"))
+        return (torch.softmax(s, dim=1).unsqueeze(-1) * h).sum(1)
+
+
+class Projection(nn.Module):
+    """Linear per source to d_model, concatenated into one token sequence."""
+
+    def __init__(self, shapes: dict[str, tuple[int, int]], d: int, token_embeddings: bool):
+        super().__init__()
+        self.sources = list(shapes)
+        self.proj = nn.ModuleDict({_key(s): nn.Linear(dim, d) for s, (_, dim) in shapes.items()})
+        self.embed = nn.ParameterDict(
+            {_key(s): nn.Parameter(torch.zeros(t, d)) for s, (t, _) in shapes.items()}
+        ) if token_embeddings else None
+
+    def forward(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
+        out = []
+        for s in self.sources:
+            x = self.proj[_key(s)](feats[s])
+            if self.embed is not None:
+                x = x + self.embed[_key(s)]
+            out.append(x)
+        return torch.cat(out, dim=1)
+
+
+def _transformer(cfg: DecoderConfig) -> nn.Transformer:
+    return nn.Transformer(d_model=cfg.d_model, nhead=cfg.n_heads, num_encoder_layers=cfg.enc_layers,
+                          num_decoder_layers=cfg.dec_layers, dim_feedforward=cfg.ff,
+                          dropout=cfg.dropout, activation="gelu", batch_first=True)
+
+
+class LambdaRepformer(nn.Module):
+    def __init__(self, cfg: DecoderConfig, image_shapes: dict[str, tuple[int, int]],
+                 text_shapes: dict[str, tuple[int, int]]):
+        super().__init__()
+        if cfg.variant not in VARIANTS:
+            raise SpomError(f"unknown decoder variant {cfg.variant!r} (available: {', '.join(VARIANTS)})")
+        self.cfg = cfg
+        d = cfg.d_model
+        self.image = Projection(image_shapes, d, cfg.token_embeddings) if cfg.variant != "instruction_only" else None
+        self.text = Projection(text_shapes, d, cfg.token_embeddings)
+        self.contrast = _transformer(cfg) if cfg.variant == "contrastive" else None
+        self.align = _transformer(cfg)
+        self.pool = AttentionPool(d)
+        self.head = nn.Sequential(nn.Linear(d, cfg.head_hidden), nn.BatchNorm1d(cfg.head_hidden),
+                                  nn.ReLU(), nn.Linear(cfg.head_hidden, 2))
+
+    def forward(self, before: dict, after: dict, texts: dict, text_mask: torch.Tensor) -> torch.Tensor:
+        """Returns logits B×2 (index 1 = success). text_mask: B×L, True for real tokens."""
+        lang, pad = self.text(texts), ~text_mask
+        if self.cfg.variant == "contrastive":
+            h = self.contrast(src=self.image(before), tgt=self.image(after))
+            h_pad = None
+        elif self.cfg.variant == "after_only":
+            h, h_pad = self.image(after), None
+        else:
+            h, h_pad = lang, pad
+        h = self.align(src=lang, tgt=h, src_key_padding_mask=pad, tgt_key_padding_mask=h_pad,
+                       memory_key_padding_mask=pad)
+        return self.head(self.pool(h, h_pad))
