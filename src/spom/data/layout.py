@@ -204,3 +204,16 @@ def write_dataset(root, episodes: list[Episode]) -> None:
     for ep in episodes:
         w.write(ep.id, ep.split or "test", ep.instruction, ep.before, ep.after, ep.label,
                 ep.extra, ep.frames)
+
+
+def fingerprint(ds: Dataset) -> str:
+    """Identifies a dataset's contents cheaply: the info file and every image's path and size."""
+    import hashlib
+
+    h = hashlib.sha256()
+    info = ds.root / ("info.json" if ds.layout == "sp-rt-1" else "hsr_info.json")
+    h.update(info.read_bytes())
+    for ep in ds.all_episodes():
+        for p in (ep.before, ep.after):
+            h.update(f"{p.relative_to(ds.root)}:{p.stat().st_size};".encode())
+    return h.hexdigest()[:16]

@@ -1,0 +1,174 @@
+"""The `spom` command. Problems the user can fix print one line and exit with code 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from spom.errors import SpomError
+
+
+def _cmd_data_metaworld(a) -> None:
+    from spom.data.metaworld import build_metaworld
+
+    out = build_metaworld(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size,
+                          seed=a.seed, workers=a.workers, frames=a.frames)
+    print(f"wrote {out} (card: {Path(out) / 'card.json'})")
+
+
+def _read(a):
+    from spom.data.layout import problems_summary, read_dataset
+
+    ds = read_dataset(a.data, strict=a.strict)
+    if ds.problems:
+        print(f"{a.data}: {problems_summary(ds)} (--strict makes this an error)", file=sys.stderr)
+    return ds
+
+
+def _cmd_train(a) -> None:
+    from spom.experiment import train_run
+    from spom.metrics import format_mean_std
+    from spom.model.config import get_preset
+    from spom.paths import default_cache_dir
+    import dataclasses
+
+    preset = get_preset(a.preset)
+    if a.epochs is not None:
+        if a.epochs < 1:
+            raise SpomError(f"--epochs: must be at least 1 (got {a.epochs})")
+        preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=a.epochs))
+    ds = _read(a)
+    summary = train_run(ds, a.out, preset, seeds=a.seeds, cache_dir=a.cache or default_cache_dir())
+    m = summary["models"]["contrastive"]
+    line = f"valid accuracy {format_mean_std(m['valid_accuracy'])}"
+    if "test_accuracy" in m:
+        line += f", test accuracy {format_mean_std(m['test_accuracy'])} over seeds {a.seeds}"
+    print(line)
+    print(f"representations used: {json.dumps(summary['representations'])}")
+    print(f"checkpoint: {Path(a.out) / 'checkpoint'} (seed {m['selected_seed']}, best validation)")
+
+
+def _cmd_eval(a) -> None:
+    from spom.evaluate import episode_report, save_predictions, save_report
+    from spom.features.cache import FeatureCache
+    from spom.paths import default_cache_dir
+    from spom.predict import Predictor
+
+    pred = Predictor.load(a.checkpoint)
+    ds = _read(a)
+    episodes = ds.split(a.split)
+    if not episodes:
+        raise SpomError(f"{a.data}: split '{a.split}' holds no valid episodes")
+    unlabelled = [e.id for e in episodes if e.label is None]
+    if unlabelled and not a.no_labels:
+        raise SpomError(f"{a.data}: episode {unlabelled[0]} has no label ('succeeded' is null); "
+                        "use --no-labels to only predict")
+    probs = pred.predict_episodes(episodes, FeatureCache(a.cache or default_cache_dir()))
+    extra = {"representations": pred.representations, "checkpoint": str(a.checkpoint),
+             "data": str(a.data), "split": a.split}
+    if a.no_labels:
+        save_predictions(a.report, episodes, probs, pred.threshold, extra)
+        print(f"wrote predictions for {len(episodes)} episodes to {a.report}")
+        return
+    report = episode_report(episodes, probs, pred.threshold, extra)
+    files = save_report(report, a.report, episodes, probs)
+    print(f"accuracy {report['accuracy']:.4f} (95% CI {report['accuracy_ci95'][0]:.4f}-"
+          f"{report['accuracy_ci95'][1]:.4f}), auroc {report['auroc']}, ece {report['ece']:.4f}, n {report['n']}")
+    print(f"representations used: {json.dumps(pred.representations)}")
+    print("wrote " + ", ".join(str(f) for f in files))
+
+
+def _cmd_predict(a) -> None:
+    from spom.predict import Predictor
+
+    if not a.instruction.strip():
+        raise SpomError("--instruction: empty or whitespace-only instruction")
+    pred = Predictor.load(a.checkpoint)
+    p = pred.predict(a.instruction, a.before, a.after, a.narrative_before, a.narrative_after)
+    if a.json:
+        print(json.dumps({"p_success": p, "success": p >= pred.threshold, "threshold": pred.threshold,
+                          "representations": pred.representations}))
+    else:
+        print(f"{p:.4f}")
+
+
+def _cmd_demo(a) -> None:
+    from spom.demo import run_demo
+
+    run_demo(a.out, episodes=a.episodes, seeds=a.seeds, epochs=a.epochs)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="spom", description="Success prediction for robot manipulation "
+                                "(Contrastive λ-Repformer).")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    data = sub.add_parser("data", help="build datasets").add_subparsers(dest="source", required=True)
+    mw = data.add_parser("metaworld", help="SP-MW: success prediction data from Meta-World rollouts")
+    mw.add_argument("--out", required=True)
+    mw.add_argument("--episodes", type=int, default=200)
+    mw.add_argument("--tasks", nargs="+", default=None)
+    mw.add_argument("--camera", default="corner")
+    mw.add_argument("--size", type=int, default=224)
+    mw.add_argument("--seed", type=int, default=0)
+    mw.add_argument("--workers", type=int, default=2)
+    mw.add_argument("--frames", type=int, default=16, help="video frames per test episode")
+    mw.set_defaults(func=_cmd_data_metaworld)
+
+    def dataset_args(q):
+        q.add_argument("--data", required=True, help="dataset folder (SP-RT-1 or SP-HSR layout)")
+        q.add_argument("--strict", action="store_true", help="malformed episodes are an error")
+        q.add_argument("--cache", default=None, help="feature cache folder (default: $SPOM_CACHE or ~/.cache/spom/features)")
+
+    tr = sub.add_parser("train", help="train on cached frozen features")
+    dataset_args(tr)
+    tr.add_argument("--out", required=True)
+    tr.add_argument("--preset", default="offline")
+    tr.add_argument("--seeds", type=int, nargs="+", default=[0])
+    tr.add_argument("--epochs", type=int, default=None)
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("eval", help="evaluate a checkpoint on a dataset split")
+    ev.add_argument("--checkpoint", required=True)
+    dataset_args(ev)
+    ev.add_argument("--split", default="test")
+    ev.add_argument("--report", required=True, help="JSON report path (PNGs are written next to it)")
+    ev.add_argument("--no-labels", action="store_true", help="only predict; write p_success per episode")
+    ev.set_defaults(func=_cmd_eval)
+
+    pr = sub.add_parser("predict", help="P(success) for one instruction and image pair")
+    pr.add_argument("--checkpoint", required=True)
+    pr.add_argument("--instruction", required=True)
+    pr.add_argument("--before", required=True)
+    pr.add_argument("--after", required=True)
+    pr.add_argument("--narrative-before", default=None)
+    pr.add_argument("--narrative-after", default=None)
+    pr.add_argument("--json", action="store_true")
+    pr.set_defaults(func=_cmd_predict)
+
+    de = sub.add_parser("demo", help="the main job: build SP-MW, train, evaluate, predict")
+    de.add_argument("--out", default="runs/demo")
+    de.add_argument("--episodes", type=int, default=None)
+    de.add_argument("--seeds", type=int, nargs="+", default=None)
+    de.add_argument("--epochs", type=int, default=None)
+    de.set_defaults(func=_cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except SpomError as e:
+        print(f"spom: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("spom: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

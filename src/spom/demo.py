@@ -1,0 +1,62 @@
+"""`spom demo`: the whole method on the embedded default, offline, in minutes on a CPU.
+
+Builds a small SP-MW dataset from Meta-World rollouts, extracts frozen features once, trains the
+offline λ-Repformer and two sanity models on the same features (instruction + after image;
+instruction only), evaluates all on test, and leaves DIR/checkpoint and DIR/report.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+from spom.atomic import atomic_write_json
+from spom.data.layout import read_dataset
+from spom.metrics import format_mean_std
+from spom.model.config import offline_preset
+
+DEMO_EPISODES = 400
+DEMO_SEEDS = (0, 1, 2)
+
+
+def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = None) -> dict:
+    from spom.data.metaworld import build_metaworld
+    from spom.experiment import train_run
+    from spom.predict import Predictor
+
+    out = Path(out)
+    seeds = tuple(seeds or DEMO_SEEDS)
+    t0 = time.time()
+    data = build_metaworld(out / "data", episodes=episodes or DEMO_EPISODES, seed=0)
+    ds = read_dataset(data, strict=True)
+    t_data = time.time() - t0
+    preset = offline_preset()
+    if epochs:
+        preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs))
+    summary = train_run(ds, out, preset, seeds=seeds,
+                        variants=("contrastive", "after_only", "instruction_only"), cache_dir=out / "cache")
+    print(f"\nSP-MW test split, {len(ds.split('test'))} episodes, mean ± std over seeds {list(seeds)}:")
+    for entry in summary["models"].values():
+        print(f"  {entry['name']:<18} accuracy {format_mean_std(entry['test_accuracy'])}   "
+              f"swap accuracy {format_mean_std(entry['test_swap_accuracy'])}")
+    main = summary["models"]["contrastive"]
+    print(f"instruction-swap accuracy (λ-Repformer): {format_mean_std(main['test_swap_accuracy'])}")
+
+    pred = Predictor.load(out / "checkpoint")
+    ep = next(e for e in ds.split("test") if e.failure_mode == "instruction_swap")
+    p = pred.predict(ep.instruction, ep.before, ep.after)
+    print(f"example: {ep.id} '{ep.instruction}' (task {ep.task}, actually "
+          f"{'success' if ep.label else ep.failure_mode}) → P(success) = {p:.3f}")
+    print(f"representations used: SR {pred.representations['SR']}, AR {pred.representations['AR'] or 'none'}, "
+          f"NR {pred.representations['NR'] or 'none'}, language {pred.representations['language']}")
+
+    report = {**main["selected_test"], "model": main["name"], "representations": summary["representations"],
+              "swap_accuracy": main["selected_test"]["per_failure_mode"].get("instruction_swap", {}).get("accuracy"),
+              "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "valid_accuracy")}
+                        for name, entry in summary["models"].items()},
+              "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},
+              "timing_s": {"data": round(t_data, 1), "total": round(time.time() - t0, 1)}}
+    atomic_write_json(out / "report.json", report)
+    print(f"wrote {out / 'report.json'} and {out / 'checkpoint'} in {time.time() - t0:.0f} s")
+    return report

@@ -1,0 +1,91 @@
+"""A training run: features for every split computed once (through the cache), then one model
+per (variant, seed), each selected on validation and evaluated on test; mean ± std over seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from spom.atomic import atomic_write_json
+from spom.checkpoint import copy_checkpoint, save_checkpoint
+from spom.data.layout import Dataset, fingerprint
+from spom.evaluate import episode_report, save_report, swap_accuracy
+from spom.features.cache import FeatureCache
+from spom.features.table import Encoders, episode_features
+from spom.metrics import mean_std
+from spom.model.config import Preset
+from spom.train import fit, predict_logits, probs_from_logits, shapes
+
+THRESHOLD = 0.5
+VARIANT_NAMES = {"contrastive": "λ-Repformer", "after_only": "instruction+after",
+                 "instruction_only": "instruction only"}
+
+
+def resolve_representation(preset: Preset, ds: Dataset) -> Preset:
+    """NR needs narrative text; a dataset without it trains on SR/AR alone (and says so)."""
+    rep = preset.representation
+    if rep.nr and not all(e.extra.get("narrative_before") and e.extra.get("narrative_after")
+                          for e in ds.all_episodes()):
+        rep = rep.without_nr()
+    return dataclasses.replace(preset, representation=rep)
+
+
+def load_tables(ds: Dataset, preset: Preset, cache_dir, splits=("train", "valid", "test"), progress=True):
+    encoders = Encoders(preset.representation)
+    cache = FeatureCache(cache_dir)
+    tables = {s: episode_features(encoders, ds.split(s), cache, progress) for s in splits if s in ds.splits}
+    return tables, encoders, cache
+
+
+def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrastive",), cache_dir=None,
+              progress: bool = True, log=print) -> dict:
+    out = Path(out)
+    ds.split("train"), ds.split("valid")  # both are required: say so before any work
+    preset = resolve_representation(preset, ds)
+    tables, encoders, cache = load_tables(ds, preset, cache_dir, progress=progress)
+    log(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"
+        + (f", {cache.stats['corrupt']} corrupt entries recomputed" if cache.stats["corrupt"] else ""))
+    train_tasks = [e.task for e in ds.split("train")]
+    test_eps = ds.splits.get("test")
+    meta_base = {"backbones": encoders.ids(), "threshold": THRESHOLD,
+                 "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
+    image_shapes, text_shapes = shapes(tables["train"])
+    summary = {"preset": preset.name, "representations": preset.representation.used(),
+               "seeds": list(seeds), "models": {}}
+    for variant in variants:
+        decoder = dataclasses.replace(preset.decoder, variant=variant)
+        vpreset = dataclasses.replace(preset, decoder=decoder)
+        vdir = out if variant == "contrastive" else out / variant
+        runs = []
+        for seed in seeds:
+            tcfg = dataclasses.replace(preset.train, seed=seed)
+            model, hist = fit(decoder, tcfg, tables["train"], tables["valid"], train_tasks, progress,
+                              desc=f"{VARIANT_NAMES[variant]} seed {seed}")
+            run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
+                   "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
+            if test_eps:
+                probs = probs_from_logits(predict_logits(model, tables["test"]), hist["temperature"])
+                run["test"] = episode_report(test_eps, probs, THRESHOLD)
+                run["_probs"] = probs
+            ckpt = save_checkpoint(vdir / f"seed{seed}" / "checkpoint", model,
+                                   dataclasses.replace(vpreset, train=tcfg),
+                                   {**meta_base, "image_shapes": image_shapes, "text_shapes": text_shapes,
+                                    "temperature": hist["temperature"], "history": hist["history"],
+                                    "metrics": {k: v for k, v in run.items() if not k.startswith("_")}})
+            run["checkpoint"] = str(ckpt)
+            runs.append(run)
+        best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
+        copy_checkpoint(best["checkpoint"], vdir / "checkpoint")
+        entry = {"name": VARIANT_NAMES[variant], "selected_seed": best["seed"],
+                 "valid_accuracy": mean_std([r["valid_accuracy"] for r in runs]),
+                 "runs": [{k: v for k, v in r.items() if k not in ("test", "_probs")} for r in runs]}
+        if test_eps:
+            entry["test_accuracy"] = mean_std([r["test"]["accuracy"] for r in runs])
+            swaps = [swap_accuracy(r["test"]) for r in runs]
+            if None not in swaps:
+                entry["test_swap_accuracy"] = mean_std(swaps)
+            entry["selected_test"] = best["test"]
+            save_report(best["test"], vdir / "test_report.json", test_eps, best["_probs"])
+        summary["models"][variant] = entry
+    atomic_write_json(out / "train_report.json", summary)
+    return summary

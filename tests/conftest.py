@@ -1,0 +1,66 @@
+"""Shared fixtures: a small synthetic dataset in the SP-RT-1 layout, and a model trained on it.
+
+The images carry a learnable rule (a success turns the after image's top half white), so a few
+epochs give a model whose predictions are not arbitrary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from spom.data.layout import DatasetWriter, read_dataset
+from spom.model.config import offline_preset
+
+TASKS = {"drawer-open": ["open the drawer", "pull the drawer open"],
+         "drawer-close": ["close the drawer", "push the drawer shut"]}
+
+
+def make_images(rng, success: bool, size: int = 48):
+    before = rng.integers(0, 120, (size, size, 3), dtype=np.uint8)
+    after = before.copy()
+    if success:
+        after[: size // 2] = 255
+    return before, after
+
+
+def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), seed: int = 0):
+    rng = np.random.default_rng(seed)
+    w = DatasetWriter(root)
+    n = 0
+    for split, k in counts:
+        for i in range(k):
+            task = list(TASKS)[i % 2]
+            success = i % 3 != 0
+            mode = None if success else ("early_stop" if i % 2 else "instruction_swap")
+            before, after = make_images(rng, success)
+            w.write(f"episode{n}", split, TASKS[task][(i // 2) % 2], before, after, success,
+                    {"task": task, "failure_mode": mode, "source": "synthetic", "seed": n})
+            n += 1
+    return root
+
+
+@pytest.fixture(scope="session")
+def synthetic_dataset(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("synthetic") / "data")
+
+
+def tiny_preset(epochs: int = 3):
+    p = offline_preset()
+    return dataclasses.replace(
+        p, decoder=dataclasses.replace(p.decoder, d_model=32, n_heads=2, ff=64),
+        train=dataclasses.replace(p.train, epochs=epochs, batch_size=8))
+
+
+@pytest.fixture(scope="session")
+def trained_run(synthetic_dataset, tmp_path_factory):
+    """A run folder (checkpoint, train_report.json) trained on the synthetic dataset."""
+    from spom.experiment import train_run
+
+    out = tmp_path_factory.mktemp("run")
+    cache = tmp_path_factory.mktemp("cache")
+    train_run(read_dataset(synthetic_dataset), out, tiny_preset(), seeds=(0, 1), cache_dir=cache,
+              progress=False, log=lambda *_: None)
+    return out

@@ -1,0 +1,101 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from spom.data.layout import DatasetWriter, problems_summary, read_dataset, write_dataset
+from spom.errors import SpomError
+
+
+def _write(root, n=3, split="train", extra=None):
+    w = DatasetWriter(root)
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        img = rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)
+        w.write(f"episode{i}", split, "open the drawer", img, img, i % 2 == 0, extra)
+    return root
+
+
+def test_round_trip_keeps_extra_fields_and_bytes(tmp_path):
+    src = _write(tmp_path / "a", extra={"task": "drawer-open", "failure_mode": None, "frames": [1, 2]})
+    ds = read_dataset(src)
+    assert ds.layout == "sp-rt-1" and list(ds.splits) == ["train"] and not ds.problems
+    ep = ds.split("train")[0]
+    assert ep.instruction == "open the drawer" and ep.label is True
+    assert ep.extra == {"task": "drawer-open", "failure_mode": None, "frames": [1, 2]}
+    write_dataset(tmp_path / "b", ds.all_episodes())
+    assert json.loads((tmp_path / "b/info.json").read_text()) == json.loads((src / "info.json").read_text())
+    assert (tmp_path / "b/train/episode0/0.jpg").read_bytes() == ep.before.read_bytes()
+
+
+def test_reads_public_layout_with_frames_and_numeric_order(tmp_path):
+    root = tmp_path / "SP-RT-1"
+    info = {}
+    for n in (2, 10, 1):
+        d = root / "test" / f"episode{n}"
+        (d / "frames").mkdir(parents=True)
+        for name in ("0.jpg", "1.jpg", "frames/000.jpg", "frames/001.jpg"):
+            Image.new("RGB", (8, 8), (n, 0, 0)).save(d / name)
+        info[f"episode{n}"] = {"description": "pick coke can", "succeeded": False, "task": "x"}
+    (root / "info.json").write_text(json.dumps(info))
+    ds = read_dataset(root)
+    assert [e.id for e in ds.split("test")] == ["episode1", "episode2", "episode10"]
+    assert len(ds.split("test")[0].frames) == 2
+    with pytest.raises(SpomError, match="no 'train' split.*found: test"):
+        ds.split("train")
+
+
+def test_reads_sp_hsr_layout(tmp_path):
+    root = tmp_path / "SP-HSR"
+    d = root / "hsr_data" / "hsr_episode0"
+    d.mkdir(parents=True)
+    Image.new("RGB", (8, 8)).save(d / "a.png")
+    Image.new("RGB", (8, 8)).save(d / "b.png")
+    (root / "hsr_info.json").write_text(json.dumps({"hsr_episode0": {"description": "x", "succeeded": True}}))
+    ds = read_dataset(root)
+    assert ds.layout == "sp-hsr" and ds.split("test")[0].before.name == "a.png"
+
+
+def test_malformed_episodes_are_named_skipped_or_strict(tmp_path):
+    root = _write(tmp_path / "d", n=5)
+    info = json.loads((root / "info.json").read_text())
+    (root / "train/episode0/2.jpg").write_bytes((root / "train/episode0/0.jpg").read_bytes())  # 3 images
+    (root / "train/episode1/1.jpg").write_bytes(b"not a jpeg")  # corrupt
+    info["episode2"]["succeeded"] = "yes"  # non-boolean label
+    info["episode9"] = {"description": "x", "succeeded": True}  # entry without folder
+    del info["episode3"]  # folder without entry
+    (root / "info.json").write_text(json.dumps(info))
+    ds = read_dataset(root)
+    assert [e.id for e in ds.split("train")] == ["episode4"]
+    text = "\n".join(ds.problems)
+    for needle in ("episode0: not exactly two images (3)", "episode1: unreadable image 1.jpg",
+                   "episode2: 'succeeded' is not a boolean", "episode3: folder has no entry",
+                   "episode9: entry in info.json has no episode folder"):
+        assert needle in text
+    assert problems_summary(ds).startswith("skipped 5 malformed episode(s)")
+    with pytest.raises(SpomError, match="malformed dataset: episode0"):
+        read_dataset(root, strict=True)
+
+
+def test_bad_info_json_and_missing_folder(tmp_path):
+    with pytest.raises(SpomError, match="dataset folder not found"):
+        read_dataset(tmp_path / "nope")
+    (tmp_path / "info.json").write_text("{broken")
+    with pytest.raises(SpomError, match="info.json: not valid JSON"):
+        read_dataset(tmp_path)
+    (tmp_path / "info.json").unlink()
+    with pytest.raises(SpomError, match="no info.json"):
+        read_dataset(tmp_path)
+
+
+def test_writer_removes_half_written_episodes_on_reopen(tmp_path):
+    root = _write(tmp_path / "d", n=2)
+    # Killed mid-episode: a temp folder, and a renamed folder whose info entry never landed.
+    (root / "train/.tmp-episode2").mkdir()
+    shutil.copytree(root / "train/episode1", root / "train/episode3")
+    w = DatasetWriter(root)
+    assert w.has("episode1") and not w.has("episode3")
+    assert sorted(p.name for p in (root / "train").iterdir()) == ["episode0", "episode1"]
+    assert not read_dataset(root).problems

@@ -1,0 +1,61 @@
+import json
+
+import pytest
+import torch
+
+from spom.model.config import Preset, get_preset, offline_preset, paper_preset
+from spom.model.repformer import LambdaRepformer
+from spom.errors import SpomError
+
+IMAGE = {"e:pooled": (1, 1280), "e:grid": (196, 112)}
+TEXT = {"t:tokens": (16, 384), "t:pooled": (1, 384)}
+
+
+def _inputs(b=3):
+    before = {s: torch.randn(b, *shape) for s, shape in IMAGE.items()}
+    after = {s: torch.randn(b, *shape) for s, shape in IMAGE.items()}
+    texts = {s: torch.randn(b, *shape) for s, shape in TEXT.items()}
+    mask = torch.ones(b, 17, dtype=torch.bool)
+    mask[:, 5:16] = False  # padding of a 5-token instruction
+    return before, after, texts, mask
+
+
+def test_paper_preset_is_the_published_decoder():
+    p = paper_preset()
+    d, t = p.decoder, p.train
+    assert (d.d_model, d.n_heads, d.enc_layers, d.dec_layers, d.ff, d.dropout) == (512, 8, 4, 4, 2048, 0.4)
+    assert (t.optimizer, t.lr, t.weight_decay, t.batch_size, t.epochs) == ("adam", 1e-6, 0.1, 32, 150)
+    assert not d.token_embeddings and p.representation.grid_pool == 1
+    m = LambdaRepformer(d, IMAGE, TEXT)
+    n = sum(x.numel() for x in m.parameters())
+    assert 55e6 < n < 70e6  # DESIGN.md §1: ~59-65M depending on input widths
+    assert m.contrast.encoder.layers[0].self_attn.num_heads == 8
+
+
+@pytest.mark.parametrize("variant", ["contrastive", "after_only", "instruction_only"])
+def test_variants_give_two_logits_and_ignore_padding(variant):
+    import dataclasses
+
+    cfg = dataclasses.replace(offline_preset().decoder, variant=variant)
+    torch.manual_seed(0)
+    m = LambdaRepformer(cfg, IMAGE, TEXT).eval()
+    before, after, texts, mask = _inputs()
+    out = m(before, after, texts, mask)
+    assert out.shape == (3, 2) and torch.isfinite(out).all()
+    texts2 = {s: t.clone() for s, t in texts.items()}
+    texts2["t:tokens"][:, 5:] = 99.0  # padded positions must not matter
+    assert torch.allclose(out, m(before, after, texts2, mask), atol=1e-5)
+    before2 = {s: t + 1 for s, t in before.items()}
+    changed = not torch.allclose(out, m(before2, after, texts, mask), atol=1e-5)
+    assert changed == (variant == "contrastive")  # only the λ-Repformer looks at the before image
+
+
+def test_presets_and_config_round_trip():
+    with pytest.raises(SpomError, match="unknown preset 'big'.*offline, paper"):
+        get_preset("big")
+    p = offline_preset()
+    assert Preset.from_dict(json.loads(json.dumps(p.to_dict()))) == p
+    d = p.to_dict()
+    d["decoder"]["wings"] = 2
+    with pytest.raises(SpomError, match="wings"):
+        Preset.from_dict(d)

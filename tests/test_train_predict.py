@@ -1,0 +1,83 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import spom
+from spom.checkpoint import load_checkpoint
+from spom.data.layout import read_dataset
+from spom.errors import SpomError
+
+
+def test_run_folder_holds_selected_checkpoint_and_seed_summary(trained_run):
+    summary = json.loads((trained_run / "train_report.json").read_text())
+    m = summary["models"]["contrastive"]
+    assert summary["seeds"] == [0, 1] and m["test_accuracy"]["n"] == 2
+    best = max(m["runs"], key=lambda r: r["valid_accuracy"])
+    assert m["selected_seed"] == best["seed"]
+    assert (trained_run / "checkpoint/model.safetensors").read_bytes() == \
+        (trained_run / f"seed{best['seed']}/checkpoint/model.safetensors").read_bytes()
+    cfg = json.loads((trained_run / "checkpoint/config.json").read_text())
+    for key in ("preset", "backbones", "dataset", "representations", "temperature", "image_shapes"):
+        assert key in cfg
+    assert cfg["representations"]["NR"] == []  # the synthetic data carries no narratives
+    assert len(cfg["dataset"]["fingerprint"]) == 16
+
+
+def test_model_learns_the_synthetic_rule(trained_run, synthetic_dataset):
+    pred = spom.load(trained_run)
+    eps = read_dataset(synthetic_dataset).split("test")
+    probs = pred.predict_episodes(eps, progress=False)
+    assert ((probs >= 0.5) == np.array([e.label for e in eps])).mean() >= 0.75
+
+
+def test_predict_accepts_paths_pil_and_arrays_alike(trained_run, synthetic_dataset):
+    pred = spom.load(trained_run / "checkpoint" / "config.json")
+    ep = read_dataset(synthetic_dataset).split("test")[1]
+    p_path = pred.predict(ep.instruction, ep.before, ep.after)
+    p_pil = pred.predict(ep.instruction, Image.open(ep.before), Image.open(ep.after))
+    p_arr = pred.predict(ep.instruction, np.asarray(Image.open(ep.before)), np.asarray(Image.open(ep.after)))
+    assert 0.0 <= p_path <= 1.0 and p_path == pytest.approx(p_pil, abs=1e-6) == pytest.approx(p_arr, abs=1e-6)
+    gray = np.asarray(Image.open(ep.before).convert("L"))
+    rgba = np.asarray(Image.open(ep.after).convert("RGBA").resize((97, 31)))
+    assert 0.0 <= pred.predict(ep.instruction, gray, rgba) <= 1.0
+    with pytest.raises(SpomError, match="empty or whitespace"):
+        pred.predict("   ", ep.before, ep.after)
+
+
+def test_checkpoint_from_other_version_or_incomplete(trained_run, tmp_path):
+    import shutil
+
+    bad = tmp_path / "ck"
+    shutil.copytree(trained_run / "checkpoint", bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["format_version"] = 99
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(SpomError, match="format version 99"):
+        load_checkpoint(bad)
+    cfg["format_version"] = 1
+    cfg["backbones"]["efficientnet-lite0"] = "efficientnet-lite0/other-preprocessing"
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(SpomError, match="trained with backbone 'efficientnet-lite0/other"):
+        spom.load(bad)
+    (bad / "model.safetensors").unlink()
+    with pytest.raises(SpomError, match="model.safetensors: missing checkpoint file"):
+        load_checkpoint(bad)
+    with pytest.raises(SpomError, match="checkpoint not found"):
+        load_checkpoint(tmp_path / "nothing")
+
+
+def test_swap_candidates_prefer_nearest_other_task_instruction():
+    import torch
+
+    from spom.features.table import FeatureTable
+    from spom.train import swap_candidates
+
+    vecs = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [0.95, 0.05]])[:, None, :]
+    # instructions: 0 "open the drawer", 1 "close the drawer", 2 "press the button", 3 paraphrase of 0
+    table = FeatureTable({}, {}, {"t:pooled": vecs}, torch.ones(4, 1, dtype=torch.bool),
+                         ["o", "c", "b", "o2"], torch.tensor([0, 3, 1, 2]), torch.tensor([1, 1, 1, 1]))
+    cands = swap_candidates(table, ["open", "open", "close", "button"], k=2)
+    assert cands[0] == [1, 2] and cands[1] == [1, 2]  # never the task's own paraphrase (3 or 0)
+    assert cands[2][0] == 3  # nearest instruction of another task first
