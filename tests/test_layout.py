@@ -67,6 +67,8 @@ def test_malformed_episodes_are_named_skipped_or_strict(tmp_path):
     info["episode9"] = {"description": "x", "succeeded": True}  # entry without folder
     del info["episode3"]  # folder without entry
     (root / "info.json").write_text(json.dumps(info))
+    (root / "valid").mkdir()
+    (root / "test").mkdir()
     ds = read_dataset(root)
     assert [e.id for e in ds.split("train")] == ["episode4"]
     text = "\n".join(ds.problems)
@@ -99,3 +101,12 @@ def test_writer_removes_half_written_episodes_on_reopen(tmp_path):
     assert w.has("episode1") and not w.has("episode3")
     assert sorted(p.name for p in (root / "train").iterdir()) == ["episode0", "episode1"]
     assert not read_dataset(root).problems
+
+
+def test_dataset_holding_only_some_splits_is_not_malformed(tmp_path):
+    root = _write(tmp_path / "d", n=4)
+    info = json.loads((root / "info.json").read_text())
+    info["episode77"] = {"description": "x", "succeeded": True}  # belongs to a split not downloaded
+    (root / "info.json").write_text(json.dumps(info))
+    ds = read_dataset(root, strict=True)
+    assert list(ds.splits) == ["train"] and not ds.problems

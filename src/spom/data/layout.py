@@ -118,8 +118,11 @@ def read_dataset(root, strict: bool = False) -> Dataset:
             else:
                 eps.append(ep)
         splits[split] = eps
-    for name in sorted(set(info) - seen, key=_episode_sort_key):
-        problems.append(f"{name}: entry in {info_path.name} has no episode folder")
+    # info.json lists every split's episodes; when a split folder is absent (a dataset holding
+    # only test/, say) an entry without a folder may belong to it, so it is not a problem.
+    if all(f.is_dir() for f in folders.values()):
+        for name in sorted(set(info) - seen, key=_episode_sort_key):
+            problems.append(f"{name}: entry in {info_path.name} has no episode folder")
     if strict and problems:
         raise SpomError(f"{root}: malformed dataset: {problems[0]}" +
                         (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
