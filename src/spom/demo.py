@@ -39,12 +39,13 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     print(f"\nSP-MW test split, {len(ds.split('test'))} episodes, mean ± std over seeds {list(seeds)}:")
     for entry in summary["models"].values():
         print(f"  {entry['name']:<18} accuracy {format_mean_std(entry['test_accuracy'])}   "
-              f"swap accuracy {format_mean_std(entry['test_swap_accuracy'])}")
+              f"swap accuracy {_fmt(entry.get('test_swap_accuracy'))}")
     main = summary["models"]["contrastive"]
-    print(f"instruction-swap accuracy (λ-Repformer): {format_mean_std(main['test_swap_accuracy'])}")
+    print(f"instruction-swap accuracy (λ-Repformer): {_fmt(main.get('test_swap_accuracy'))}")
 
     pred = Predictor.load(out / "checkpoint")
-    ep = next(e for e in ds.split("test") if e.failure_mode == "instruction_swap")
+    test = ds.split("test")
+    ep = next((e for e in test if e.failure_mode == "instruction_swap"), test[0])
     p = pred.predict(ep.instruction, ep.before, ep.after)
     print(f"example: {ep.id} '{ep.instruction}' (task {ep.task}, actually "
           f"{'success' if ep.label else ep.failure_mode}) → P(success) = {p:.3f}")
@@ -53,10 +54,14 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
 
     report = {**main["selected_test"], "model": main["name"], "representations": summary["representations"],
               "swap_accuracy": main["selected_test"]["per_failure_mode"].get("instruction_swap", {}).get("accuracy"),
-              "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "valid_accuracy")}
-                        for name, entry in summary["models"].items()},
+              "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "valid_accuracy")
+                        if k in entry} for name, entry in summary["models"].items()},
               "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},
               "timing_s": {"data": round(t_data, 1), "total": round(time.time() - t0, 1)}}
     atomic_write_json(out / "report.json", report)
     print(f"wrote {out / 'report.json'} and {out / 'checkpoint'} in {time.time() - t0:.0f} s")
     return report
+
+
+def _fmt(ms: dict | None) -> str:
+    return format_mean_std(ms) if ms else "n/a (no instruction swaps in test)"
