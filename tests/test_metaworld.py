@@ -1,0 +1,164 @@
+"""SP-MW builder: real Meta-World rollouts, rendered small and short to keep the tests quick."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from spom.data import read_dataset
+from spom.data.instructions import ANTONYMS, INSTRUCTIONS, swap_task
+from spom.data.metaworld import (DEFAULT_HELDOUT_TASKS, DEFAULT_TASKS, FAILURE_MODES, _Options,
+                                 _plan, build_metaworld)
+from spom.errors import SpomError
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# Seed 39 plans every kind within 8 episodes of these two tasks: an instruction swap in the
+# test split, all three policy failures, test-split successes.
+ARGS = dict(episodes=8, tasks=["drawer-open", "drawer-close"], size=64, frames=4, seed=39,
+            progress=False)
+
+
+def files(root: Path) -> dict:
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> Path:
+    return build_metaworld(tmp_path_factory.mktemp("mw") / "SP-MW", workers=1, **ARGS)
+
+
+def test_same_seed_same_bytes_with_parallel_workers(built, tmp_path):
+    again = build_metaworld(tmp_path / "again", workers=2, **ARGS)
+    assert files(again) == files(built)
+
+
+def test_labels_come_with_failure_modes(built):
+    ds = read_dataset(built, strict=True)
+    eps = ds.all_episodes()
+    assert len(eps) == 8 and not ds.problems
+    for ep in eps:
+        assert {"task", "source", "seed", "failure_mode", "camera", "steps"} <= set(ep.extra)
+        assert ep.extra["source"] == "metaworld" and ep.extra["camera"] == "corner"
+        assert ep.instruction == ep.instruction.lower()
+        if ep.label:
+            assert ep.failure_mode is None
+        else:
+            assert ep.failure_mode in FAILURE_MODES
+        with Image.open(ep.before) as a, Image.open(ep.after) as b:
+            assert a.size == b.size == (64, 64)
+            assert np.asarray(a).std() > 10  # a rendered scene, not a blank frame
+    modes = {ep.failure_mode for ep in eps}
+    assert modes == {None, *FAILURE_MODES}
+    seeds = [ep.extra["seed"] for ep in eps]
+    assert len(set(seeds)) == len(seeds)
+    for ep in eps:
+        if ep.failure_mode == "instruction_swap":
+            assert ep.instruction in INSTRUCTIONS[ep.extra["instruction_task"]]
+            assert ep.extra["instruction_task"] != ep.task
+
+
+def test_only_test_split_has_frames(built):
+    ds = read_dataset(built)
+    for ep in ds.all_episodes():
+        if ep.split == "test":
+            assert len(ep.frames) == 4
+            sf = ep.extra["success_frame"]
+            if ep.label:
+                assert sf is not None and 0 <= sf < 4
+            if ep.failure_mode == "instruction_swap":
+                assert sf is None
+        else:
+            assert ep.frames == [] and "success_frame" not in ep.extra
+    assert {ep.split for ep in ds.all_episodes()} >= {"train", "test"}
+
+
+def test_card_written_with_build_options(built):
+    card = json.loads((built / "card.json").read_text())
+    assert card["build"]["seed"] == 39 and card["build"]["tasks"] == ARGS["tasks"]
+    assert card["episodes"] == 8 and sum(card["tasks"].values()) == 8
+    assert card["heldout_tasks"] == DEFAULT_HELDOUT_TASKS
+
+
+@pytest.mark.parametrize("workers, sig", [(1, signal.SIGKILL), (2, signal.SIGINT)])
+def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, sig):
+    out = tmp_path / "interrupted"
+    code = ("from spom.data.metaworld import build_metaworld\n"
+            "if __name__ == '__main__':\n"
+            f"    build_metaworld({str(out)!r}, workers={workers}, **{ARGS!r})\n")
+    script = tmp_path / "build.py"
+    script.write_text(code)
+    # its own process group, so SIGINT reaches the workers too, as Ctrl-C in a terminal does
+    proc = subprocess.Popen([sys.executable, str(script)], start_new_session=True,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline and proc.poll() is None:
+            info = out / "info.json"
+            if info.exists() and len(json.loads(info.read_text())) >= 2:
+                break
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, sig)
+        proc.wait(timeout=30)
+    assert len(json.loads((out / "info.json").read_text())) < 8, "build ended before the signal"
+    # What a kill in the middle of DatasetWriter.write leaves behind.
+    (out / "train" / ".tmp-episode7").mkdir(parents=True, exist_ok=True)
+    (out / "test" / "episode99").mkdir(parents=True, exist_ok=True)
+    build_metaworld(out, workers=1, **ARGS)
+    assert files(out) == files(built)
+
+
+def test_rebuilding_with_other_options_is_refused(built, tmp_path):
+    with pytest.raises(SpomError, match="another build"):
+        build_metaworld(built, workers=1, **{**ARGS, "seed": 40})
+
+
+@pytest.mark.parametrize("kwargs, bad", [({"tasks": ["drawer-open", "drawer-opne"]}, "drawer-opne"),
+                                         ({"camera": "side"}, "side"),
+                                         ({"frames": 1}, "frames")])
+def test_bad_options_are_named(tmp_path, kwargs, bad):
+    with pytest.raises(SpomError, match=bad):
+        build_metaworld(tmp_path / "x", episodes=2, progress=False, **kwargs)
+    assert not (tmp_path / "x").exists()
+
+
+def test_plan_mix_and_splits():
+    opts = _Options(seed=0, tasks=tuple(DEFAULT_TASKS), camera="corner", size=224, frames=16)
+    plans = _plan(opts, 3000)
+    kinds = [p.kind for p in plans]
+    negatives = [k for k in kinds if k != "success"]
+    assert 0.30 <= len(negatives) / len(kinds) <= 0.40
+    assert 0.35 <= negatives.count("instruction_swap") / len(negatives) <= 0.45
+    splits = [p.split for p in plans]
+    assert splits.count("train") == 2100 and splits.count("valid") == splits.count("test") == 450
+    counts = [sum(p.task == t for p in plans) for t in DEFAULT_TASKS]
+    assert max(counts) - min(counts) <= 1
+    assert _plan(opts, 100) == plans[:100]  # a longer build extends a shorter one
+
+
+def test_task_lists_and_instructions():
+    assert len(DEFAULT_TASKS) >= 20 and not set(DEFAULT_TASKS) & set(DEFAULT_HELDOUT_TASKS)
+    assert "handle-press" not in DEFAULT_TASKS
+    for task in DEFAULT_TASKS + DEFAULT_HELDOUT_TASKS:
+        sentences = INSTRUCTIONS[task]
+        assert len(set(sentences)) >= 3
+        assert all(s == s.lower().strip() and s.replace(" ", "").isalpha() for s in sentences)
+    for a, b in ANTONYMS.items():
+        assert ANTONYMS[b] == a and a in INSTRUCTIONS and b in INSTRUCTIONS
+    assert {"drawer-open", "door-open", "window-open", "faucet-open"} <= set(ANTONYMS)
+    rng = np.random.default_rng(0)
+    for task in DEFAULT_TASKS:
+        picks = {swap_task(task, DEFAULT_TASKS, rng) for _ in range(50)}
+        assert task not in picks
+        if task in ANTONYMS:
+            assert ANTONYMS[task] in picks
+    assert "button-press" not in {swap_task("button-press-topdown", ["button-press"], rng)
+                                  for _ in range(50)}
