@@ -28,17 +28,17 @@ def make_images(rng, success: bool, size: int = 48):
 
 def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), seed: int = 0):
     rng = np.random.default_rng(seed)
-    w = DatasetWriter(root)
     n = 0
-    for split, k in counts:
-        for i in range(k):
-            task = list(TASKS)[i % 2]
-            success = i % 3 != 0
-            mode = None if success else ("early_stop" if i % 2 else "instruction_swap")
-            before, after = make_images(rng, success)
-            w.write(f"episode{n}", split, TASKS[task][(i // 2) % 2], before, after, success,
-                    {"task": task, "failure_mode": mode, "source": "synthetic", "seed": n})
-            n += 1
+    with DatasetWriter(root) as w:
+        for split, k in counts:
+            for i in range(k):
+                task = list(TASKS)[i % 2]
+                success = i % 3 != 0
+                mode = None if success else ("early_stop" if i % 2 else "instruction_swap")
+                before, after = make_images(rng, success)
+                w.write(f"episode{n}", split, TASKS[task][(i // 2) % 2], before, after, success,
+                        {"task": task, "failure_mode": mode, "source": "synthetic", "seed": n})
+                n += 1
     return root
 
 

@@ -21,10 +21,10 @@ EPISODES = [  # name, split, instruction, label, extra
 
 
 def make_dataset(root):
-    w = DatasetWriter(root)
     img = np.full((8, 8, 3), 128, np.uint8)
-    for name, split, text, label, extra in EPISODES:
-        w.write(name, split, text, img, img, label, extra)
+    with DatasetWriter(root) as w:
+        for name, split, text, label, extra in EPISODES:
+            w.write(name, split, text, img, img, label, extra)
     return root
 
 

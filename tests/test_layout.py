@@ -10,11 +10,11 @@ from spom.errors import SpomError
 
 
 def _write(root, n=3, split="train", extra=None):
-    w = DatasetWriter(root)
     rng = np.random.default_rng(0)
-    for i in range(n):
-        img = rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)
-        w.write(f"episode{i}", split, "open the drawer", img, img, i % 2 == 0, extra)
+    with DatasetWriter(root) as w:
+        for i in range(n):
+            img = rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)
+            w.write(f"episode{i}", split, "open the drawer", img, img, i % 2 == 0, extra)
     return root
 
 

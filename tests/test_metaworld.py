@@ -101,8 +101,7 @@ def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, 
     try:
         deadline = time.time() + 90
         while time.time() < deadline and proc.poll() is None:
-            info = out / "info.json"
-            if info.exists() and len(json.loads(info.read_text())) >= 2:
+            if len([d for d in out.glob("*/episode*") if d.is_dir()]) >= 2:
                 break
             time.sleep(0.02)
     finally:

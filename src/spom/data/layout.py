@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -147,15 +148,19 @@ class DatasetWriter:
     """Writes the SP-RT-1 layout one episode at a time, resumably.
 
     An episode's folder is written under a temp name and renamed into place, then info.json is
-    rewritten atomically; an interrupted build therefore leaves only whole episodes, and a folder
-    without an info entry (killed between the two steps) is removed on the next open.
+    rewritten atomically (at most once a second, and on flush()); an interrupted build therefore
+    leaves only whole episodes, and a folder without an info entry (killed before its entry was
+    flushed) is removed on the next open and rebuilt.
     """
+
+    FLUSH_EVERY_S = 1.0  # rewriting info.json per episode would cost O(n²) over a large build
 
     def __init__(self, root):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.info_path = self.root / "info.json"
         self.info: dict = _read_info(self.info_path) if self.info_path.exists() else {}
+        self._flushed_at = 0.0
         for split in SPLITS:
             folder = self.root / split
             if not folder.is_dir():
@@ -163,6 +168,12 @@ class DatasetWriter:
             for d in folder.iterdir():
                 if d.is_dir() and (d.name.startswith(".tmp-") or d.name not in self.info):
                     shutil.rmtree(d)
+
+    def __enter__(self) -> "DatasetWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.flush()
 
     def has(self, name: str) -> bool:
         return name in self.info
@@ -187,11 +198,13 @@ class DatasetWriter:
             shutil.rmtree(final)
         tmp.rename(final)
         self.info[name] = {"description": instruction, "succeeded": label, **(extra or {})}
-        self.flush()
+        if time.monotonic() - self._flushed_at > self.FLUSH_EVERY_S:
+            self.flush()
 
     def flush(self) -> None:
         ordered = dict(sorted(self.info.items(), key=lambda kv: _episode_sort_key(kv[0])))
         atomic_write_json(self.info_path, ordered)
+        self._flushed_at = time.monotonic()
 
 
 def _put_image(img, stem: Path) -> None:
@@ -203,10 +216,10 @@ def _put_image(img, stem: Path) -> None:
 
 def write_dataset(root, episodes: list[Episode]) -> None:
     """Write episodes (with their split) in the SP-RT-1 layout; image files are copied as is."""
-    w = DatasetWriter(root)
-    for ep in episodes:
-        w.write(ep.id, ep.split or "test", ep.instruction, ep.before, ep.after, ep.label,
-                ep.extra, ep.frames)
+    with DatasetWriter(root) as w:
+        for ep in episodes:
+            w.write(ep.id, ep.split or "test", ep.instruction, ep.before, ep.after, ep.label,
+                    ep.extra, ep.frames)
 
 
 def fingerprint(ds: Dataset) -> str:

@@ -451,10 +451,13 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str = "corner"
                          r["label"], r["extra"], r["frames"])
             bar.update()
 
-    with bar:
-        if workers == 1 or len(units) <= 1:
-            _run_here(todo, opts, save)
-        else:
-            _run_parallel(units, opts, min(workers, len(units)), save)
+    try:
+        with bar:
+            if workers == 1 or len(units) <= 1:
+                _run_here(todo, opts, save)
+            else:
+                _run_parallel(units, opts, min(workers, len(units)), save)
+    finally:
+        writer.flush()  # also on Ctrl-C: what was written is kept
     write_card(out, card)
     return out

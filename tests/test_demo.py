@@ -1,0 +1,27 @@
+"""The main job end to end on real Meta-World rollouts (a handful of episodes)."""
+
+import json
+
+from spom.cli import main
+from spom.predict import Predictor
+
+REPORT_KEYS = {"accuracy", "balanced_accuracy", "precision", "recall", "f1", "auroc", "ece", "brier",
+               "confusion", "n", "per_task", "per_failure_mode"}
+
+
+def test_demo_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--episodes", "20", "--seeds", "0", "--epochs", "2"]) == 0
+    text = capsys.readouterr().out
+    for name in ("λ-Repformer", "instruction+after", "instruction only"):
+        assert name in text
+    assert "instruction-swap accuracy" in text and "P(success) =" in text and "representations used" in text
+    report = json.loads((out / "report.json").read_text())
+    assert REPORT_KEYS <= set(report) and report["n"] == sum(report["confusion"].values()) > 0
+    assert set(report["seeds"]) == {"contrastive", "after_only", "instruction_only"}
+    assert report["representations"]["SR"] and report["representations"]["AR"] == []
+    pred = Predictor.load(out / "checkpoint")
+    assert pred.config["dataset"]["root"] == str(out / "data")
+    # A rerun reuses the dataset and the cached features.
+    assert main(["demo", "--out", str(out), "--episodes", "20", "--seeds", "0", "--epochs", "1"]) == 0
+    assert "0 computed" in capsys.readouterr().out
