@@ -161,3 +161,16 @@ def test_task_lists_and_instructions():
             assert ANTONYMS[task] in picks
     assert "button-press" not in {swap_task("button-press-topdown", ["button-press"], rng)
                                   for _ in range(50)}
+
+
+def test_cli_builds_and_reports_bad_task(tmp_path, capsys):
+    from spom.cli import main
+
+    out = tmp_path / "cli"
+    assert main(["data", "metaworld", "--out", str(out), "--episodes", "3", "--tasks", "drawer-open",
+                 "--size", "32", "--frames", "2", "--workers", "1"]) == 0
+    assert len(json.loads((out / "info.json").read_text())) == 3 and (out / "card.json").exists()
+    capsys.readouterr()
+    assert main(["data", "metaworld", "--out", str(tmp_path / "bad"), "--tasks", "drawer-opne"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "drawer-opne" in err[0]
