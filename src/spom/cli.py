@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -32,7 +33,6 @@ def _cmd_train(a) -> None:
     from spom.metrics import format_mean_std
     from spom.model.config import get_preset
     from spom.paths import default_cache_dir
-    import dataclasses
 
     preset = get_preset(a.preset)
     if a.epochs is not None:

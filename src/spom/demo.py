@@ -13,10 +13,11 @@ from pathlib import Path
 
 from spom.atomic import atomic_write_json
 from spom.data.layout import read_dataset
+from spom.evaluate import swap_accuracy
 from spom.metrics import format_mean_std
 from spom.model.config import offline_preset
 
-DEMO_EPISODES = 400
+DEMO_EPISODES = 800
 DEMO_SEEDS = (0, 1, 2)
 
 
@@ -53,7 +54,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
           f"NR {pred.representations['NR'] or 'none'}, language {pred.representations['language']}")
 
     report = {**main["selected_test"], "model": main["name"], "representations": summary["representations"],
-              "swap_accuracy": main["selected_test"]["per_failure_mode"].get("instruction_swap", {}).get("accuracy"),
+              "swap_accuracy": swap_accuracy(main["selected_test"]),
               "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "valid_accuracy")
                         if k in entry} for name, entry in summary["models"].items()},
               "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},
