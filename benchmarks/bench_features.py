@@ -1,0 +1,105 @@
+"""Feature extraction throughput: our pipeline vs the bare backbone, EfficientNet-Lite0, batch 16.
+
+    pipeline   encode_cached(JPEG paths, fresh FeatureCache): hash the file bytes, decode,
+               normalise, forward, float16, write one cache entry per image
+    bare       forward_bare (extract_features) on the same images, already preprocessed
+    all hits   encode_cached again on the same cache: every entry read back, no forward
+
+The machine is shared and its load swings within seconds, so the comparison is made batch by
+batch: for each batch of 16 images, bare, pipeline and all-hits run back to back; the overhead
+ratio is the median of the per-batch pipeline/bare ratios, images/s come from median batch
+times. Also the per-image cost of each pipeline step on its own.
+
+    python benchmarks/bench_features.py [--quick]
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from _common import median, parse_args, percentile, photo_like, report, timed
+
+from spom.data.images import load_rgb, save_jpeg
+from spom.encoders import create_backbone
+from spom.encoders.efficientnet import preprocess
+from spom.features.cache import FeatureCache, image_key
+from spom.features.extract import _to_store, encode_cached
+
+BATCH = 16
+
+
+def main():
+    args = parse_args(__doc__.splitlines()[0])
+    started = time.perf_counter()
+    n, rounds = (32, 1) if args.quick else (256, 2)
+    with tempfile.TemporaryDirectory(prefix="spom-bench-features-") as tmp:
+        run(Path(tmp), n, rounds, args.quick, started)
+
+
+def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
+    rng = np.random.default_rng(0)
+    (tmp / "images").mkdir()
+    paths = [tmp / "images" / f"{i:04d}.jpg" for i in range(n)]
+    for p in paths:
+        save_jpeg(photo_like(rng), p)
+    load_s, bb = timed(create_backbone, "efficientnet-lite0")
+    decoded = [load_rgb(p) for p in paths]
+    x = preprocess(decoded, bb.size)
+
+    def bare(b):
+        with torch.inference_mode():
+            bb.forward_bare(x[b:b + BATCH])
+
+    bare(0), bb.encode(decoded[:BATCH])  # warm-up: first calls build kernels, allocate
+    t_bare, t_pipe, t_hits = [], [], []
+    for r in range(rounds):
+        cache = FeatureCache(tmp / f"cache{r}")
+        for b in range(0, n, BATCH):
+            chunk = paths[b:b + BATCH]
+            t_bare.append(timed(bare, b)[0])
+            t_pipe.append(timed(encode_cached, bb, chunk, cache, BATCH, False)[0])
+            t_hits.append(timed(encode_cached, bb, chunk, cache, BATCH, False)[0])
+        assert cache.stats["misses"] == n and cache.stats["hits"] == n, cache.stats
+    ratios = [p / b for p, b in zip(t_pipe, t_bare)]
+
+    # Each pipeline step on its own, per image (ms), same images.
+    sample = bb.encode(decoded[:1])
+    arrays = {k: _to_store(v[0]) for k, v in sample.items()}
+    probe = FeatureCache(tmp / "probe")
+    steps = {
+        "hash (sha256 of file)": lambda: [image_key(p) for p in paths],
+        "decode JPEG (load_rgb)": lambda: [load_rgb(p) for p in paths],
+        "preprocess (normalise, NCHW)": lambda: [preprocess(decoded[b:b + BATCH], bb.size)
+                                                 for b in range(0, n, BATCH)],
+        "cache write (npz, atomic)": lambda: [probe.put(bb.id, f"{i:064x}", arrays) for i in range(n)],
+        "cache read (npz)": lambda: [probe.get(bb.id, f"{i:064x}") for i in range(n)],
+    }
+    step_ms = {k: median([timed(f)[0] for _ in range(3)]) / n * 1e3 for k, f in steps.items()}
+
+    ips = lambda ts: BATCH / median(ts)  # noqa: E731
+    rows = [("images (224×224 JPEG) × passes", f"{n} × {rounds}"),
+            ("backbone load (s)", load_s),
+            ("bare forward_bare (images/s)", ips(t_bare)),
+            ("pipeline, cold cache (images/s)", ips(t_pipe)),
+            ("pipeline, all cache hits (images/s)", ips(t_hits)),
+            ("pipeline / bare time (median ratio)", median(ratios)),
+            ("  ratio p10 – p90", f"{percentile(ratios, 10):.3f} – {percentile(ratios, 90):.3f}"),
+            ("pipeline overhead (ms/image)", (median(t_pipe) - median(t_bare)) / BATCH * 1e3),
+            ("noise: bare batch time p90 / p10", percentile(t_bare, 90) / percentile(t_bare, 10))]
+    rows += [(f"  step: {k} (ms/image)", v) for k, v in step_ms.items()]
+    data = {"images": n, "passes": rounds, "batch_size": BATCH, "backbone": bb.id,
+            "backbone_load_s": load_s,
+            "batch_s": {"bare": t_bare, "pipeline_cold": t_pipe, "pipeline_hits": t_hits},
+            "images_per_s": {"bare": ips(t_bare), "pipeline_cold": ips(t_pipe),
+                             "pipeline_hits": ips(t_hits)},
+            "pipeline_over_bare_median": median(ratios), "step_ms_per_image": step_ms}
+    report("features", rows, data, started, quick)
+
+
+if __name__ == "__main__":
+    main()
