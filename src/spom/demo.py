@@ -17,7 +17,7 @@ from spom.evaluate import swap_accuracy
 from spom.metrics import format_mean_std
 from spom.model.config import offline_preset
 
-DEMO_EPISODES = 800
+DEMO_EPISODES = 1200
 DEMO_SEEDS = (0, 1, 2)
 
 
