@@ -26,7 +26,8 @@ def make_images(rng, success: bool, size: int = 48):
     return before, after
 
 
-def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), seed: int = 0):
+def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), seed: int = 0,
+                    narratives: bool = False):
     rng = np.random.default_rng(seed)
     n = 0
     with DatasetWriter(root) as w:
@@ -36,8 +37,12 @@ def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), see
                 success = i % 3 != 0
                 mode = None if success else ("early_stop" if i % 2 else "instruction_swap")
                 before, after = make_images(rng, success)
-                w.write(f"episode{n}", split, TASKS[task][(i // 2) % 2], before, after, success,
-                        {"task": task, "failure_mode": mode, "source": "synthetic", "seed": n})
+                extra = {"task": task, "failure_mode": mode, "source": "synthetic", "seed": n}
+                if narratives:  # what a captioner would say about each image
+                    extra["narrative_before"] = "in the image, the drawer is closed."
+                    extra["narrative_after"] = ("in the image, the top is bright white." if success
+                                                else "in the image, nothing has changed.")
+                w.write(f"episode{n}", split, TASKS[task][(i // 2) % 2], before, after, success, extra)
                 n += 1
     return root
 

@@ -81,3 +81,21 @@ def test_swap_candidates_prefer_nearest_other_task_instruction():
     cands = swap_candidates(table, ["open", "open", "close", "button"], k=2)
     assert cands[0] == [1, 2] and cands[1] == [1, 2]  # never the task's own paraphrase (3 or 0)
     assert cands[2][0] == 3  # nearest instruction of another task first
+
+
+def test_narratives_in_the_data_fill_the_nr_slot(tmp_path):
+    from conftest import tiny_preset, write_synthetic
+    from spom.experiment import train_run
+
+    data = write_synthetic(tmp_path / "nr", counts=(("train", 12), ("valid", 6)), narratives=True)
+    summary = train_run(read_dataset(data), tmp_path / "run", tiny_preset(epochs=1), cache_dir=tmp_path / "c",
+                        progress=False, log=lambda *_: None)
+    assert summary["representations"]["NR"] == ["minilm-l6:pooled"]
+    pred = spom.load(tmp_path / "run")
+    assert pred.representations["NR"] == ["minilm-l6:pooled"]
+    ep = read_dataset(data).split("valid")[0]
+    p = pred.predict(ep.instruction, ep.before, ep.after, narrative_before="in the image, a drawer.",
+                     narrative_after="in the image, the top is bright white.")
+    assert 0.0 <= p <= 1.0
+    with pytest.raises(SpomError, match="narrative"):
+        pred.predict(ep.instruction, ep.before, ep.after)

@@ -40,7 +40,8 @@ def load_tables(ds: Dataset, preset: Preset, cache_dir, splits=("train", "valid"
 def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrastive",), cache_dir=None,
               progress: bool = True, log=print) -> dict:
     out = Path(out)
-    ds.split("train"), ds.split("valid")  # both are required: say so before any work
+    for required in ("train", "valid"):  # say so before any work
+        ds.split(required)
     preset = resolve_representation(preset, ds)
     tables, encoders, cache = load_tables(ds, preset, cache_dir, progress=progress)
     log(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"
