@@ -26,7 +26,3 @@ class Episode:
     @property
     def failure_mode(self) -> str | None:
         return self.extra.get("failure_mode")
-
-    def info_entry(self) -> dict:
-        """The entry this episode has in info.json."""
-        return {"description": self.instruction, "succeeded": self.label, **self.extra}
