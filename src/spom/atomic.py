@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -23,3 +24,11 @@ def atomic_write_bytes(path, data: bytes) -> None:
 
 def atomic_write_json(path, obj) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=1, ensure_ascii=False) + "\n").encode())
+
+
+def replace_dir(tmp, final) -> None:
+    """Put a finished folder, written under a temp name beside it, in place of `final`."""
+    final = Path(final)
+    if final.exists():
+        shutil.rmtree(final)
+    Path(tmp).rename(final)

@@ -8,11 +8,10 @@ import shutil
 import tempfile
 from pathlib import Path
 
-import torch
 from safetensors.torch import load_file, save_file
 
 import spom
-from spom.atomic import atomic_write_json
+from spom.atomic import atomic_write_json, replace_dir
 from spom.errors import SpomError
 from spom.model.config import Preset
 from spom.model.repformer import LambdaRepformer
@@ -30,9 +29,7 @@ def save_checkpoint(folder, model: LambdaRepformer, preset: Preset, meta: dict) 
               "preset": preset.to_dict(), "representations": preset.representation.used(), **meta}
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
     atomic_write_json(tmp / "config.json", config)
-    if folder.exists():
-        shutil.rmtree(folder)
-    tmp.rename(folder)
+    replace_dir(tmp, folder)
     return folder
 
 
@@ -84,6 +81,4 @@ def copy_checkpoint(src, dst) -> None:
     if tmp.exists():
         shutil.rmtree(tmp)
     shutil.copytree(src, tmp)
-    if dst.exists():
-        shutil.rmtree(dst)
-    tmp.rename(dst)
+    replace_dir(tmp, dst)

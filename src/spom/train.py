@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from spom.features.table import FeatureTable
-from spom.model.config import DecoderConfig, Preset, TrainConfig
+from spom.model.config import DecoderConfig, TrainConfig
 from spom.model.repformer import LambdaRepformer
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from spom.atomic import atomic_write_json
+from spom.atomic import atomic_write_json, replace_dir
 from spom.data.episode import Episode
 from spom.data.images import is_image_file, save_jpeg
 from spom.errors import SpomError
@@ -194,9 +194,7 @@ class DatasetWriter:
             (tmp / "frames").mkdir()
             for i, f in enumerate(frames):
                 _put_image(f, tmp / "frames" / f"{i:03d}")
-        if final.exists():
-            shutil.rmtree(final)
-        tmp.rename(final)
+        replace_dir(tmp, final)
         self.info[name] = {"description": instruction, "succeeded": label, **(extra or {})}
         if time.monotonic() - self._flushed_at > self.FLUSH_EVERY_S:
             self.flush()
