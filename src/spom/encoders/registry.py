@@ -4,8 +4,9 @@
     bb.encode([rgb, rgb])  # {"pooled": (2, 1, 1280), "grid": (2, 196, 112)}
 
 A backbone's `id` names the weights and the preprocessing, so cached features are keyed by it.
-Names are registered with @register; "hf-text:<model id or folder>" loads any Hugging Face
-BERT-family / sentence-transformers encoder through `from_pretrained`.
+Names are registered with @register; families that take an argument register a prefix with
+@register_prefix, e.g. "hf-text:<model id or folder>" loads any Hugging Face BERT-family /
+sentence-transformers encoder through `from_pretrained`.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ class Backbone:
         raise NotImplementedError
 
 
-_REGISTRY: dict[str, Callable[..., Backbone]] = {}
+_REGISTRY: dict[str, Callable[[], Backbone]] = {}
+_PREFIXES: dict[str, Callable[[str], Backbone]] = {}  # "prefix" → factory(argument after "prefix:")
 
 
 def register(name: str):
@@ -39,9 +41,17 @@ def register(name: str):
     return deco
 
 
+def register_prefix(prefix: str):
+    def deco(factory):
+        _PREFIXES[prefix] = factory
+        return factory
+
+    return deco
+
+
 def available_backbones() -> list[str]:
     _load_builtin()
-    return sorted(_REGISTRY) + ["hf-text:<model id or folder>"]
+    return sorted(_REGISTRY) + [f"{p}:<model id or folder>" for p in sorted(_PREFIXES)]
 
 
 def _load_builtin() -> None:
@@ -51,10 +61,11 @@ def _load_builtin() -> None:
 
 def create_backbone(name: str) -> Backbone:
     _load_builtin()
-    if name.startswith("hf-text:"):
-        from spom.encoders.text import HFTextEncoder
-
-        return HFTextEncoder(name.split(":", 1)[1])
+    prefix, sep, arg = name.partition(":")
+    if sep and prefix in _PREFIXES:
+        if not arg:
+            raise SpomError(f"backbone {name!r}: give a model id or folder after {prefix + ':'!r}")
+        return _PREFIXES[prefix](arg)
     if name not in _REGISTRY:
         raise SpomError(f"unknown backbone {name!r} (available: {', '.join(available_backbones())})")
     return _REGISTRY[name]()

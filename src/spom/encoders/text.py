@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from spom.encoders.registry import Backbone, register
+from spom.encoders.registry import Backbone, register, register_prefix
 from spom.errors import SpomError
 
 
@@ -54,3 +54,4 @@ class HFTextEncoder(Backbone):
 
 
 register("minilm-l6")(lambda: HFTextEncoder(_minilm_path(), label="all-MiniLM-L6-v2"))
+register_prefix("hf-text")(HFTextEncoder)
