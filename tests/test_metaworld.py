@@ -130,14 +130,17 @@ def test_bad_options_are_named(tmp_path, kwargs, bad):
 
 
 def test_plan_mix_and_splits():
-    opts = _Options(seed=0, tasks=tuple(DEFAULT_TASKS), camera="corner", size=224, frames=16)
+    opts = _Options(seed=0, tasks=tuple(DEFAULT_TASKS), cameras=("corner",), size=224, frames=16)
     plans = _plan(opts, 3000)
     kinds = [p.kind for p in plans]
     negatives = [k for k in kinds if k != "success"]
     assert 0.30 <= len(negatives) / len(kinds) <= 0.40
     assert 0.35 <= negatives.count("instruction_swap") / len(negatives) <= 0.45
     splits = [p.split for p in plans]
-    assert splits.count("train") == 2100 and splits.count("valid") == splits.count("test") == 450
+    assert abs(splits.count("train") - 2100) <= 20 and abs(splits.count("test") - 450) <= 10
+    for kind in set(kinds):  # every split gets its share of every kind
+        of_kind = [p.split for p in plans if p.kind == kind]
+        assert abs(of_kind.count("test") / len(of_kind) - 0.15) < 0.02, kind
     counts = [sum(p.task == t for p in plans) for t in DEFAULT_TASKS]
     assert max(counts) - min(counts) <= 1
     assert _plan(opts, 100) == plans[:100]  # a longer build extends a shorter one

@@ -110,7 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     mw.add_argument("--out", required=True)
     mw.add_argument("--episodes", type=int, default=200)
     mw.add_argument("--tasks", nargs="+", default=None)
-    mw.add_argument("--camera", default="corner")
+    mw.add_argument("--camera", nargs="+", default=["corner"],
+                    help="one or more cameras; with several, each episode uses one of them")
     mw.add_argument("--size", type=int, default=224)
     mw.add_argument("--seed", type=int, default=0)
     mw.add_argument("--workers", type=int, default=2)

@@ -55,6 +55,7 @@ _KIND_BLOCK = (["success"] * 20 + ["instruction_swap"] * 4
                + ["early_stop"] * 2 + ["noisy_policy"] * 2 + ["wrong_target"] * 2)
 _SPLIT_BLOCK = ["train"] * 14 + ["valid"] * 3 + ["test"] * 3  # 70/15/15 per 20 episodes
 
+RECIPE_VERSION = 2  # bumped when the same options would plan different episodes (2: stratified splits)
 SETTLE_STEPS = 10  # steps run after the first reported success before the label is read
 HOLD_STEPS = 20  # an early-stopped arm holds still this long, so objects settle
 STOP_FRACTION = (0.2, 0.8)  # early_stop: share of the expert's time to success that is run
@@ -135,14 +136,14 @@ class Actor:
 class TaskEnv:
     """One Meta-World v3 task: seeded resets, scripted rollouts, frames rendered on demand."""
 
-    def __init__(self, task: str, camera: str = "corner", size: int = 224, fast: bool = True):
+    def __init__(self, task: str, size: int = 224, fast: bool = True):
         import gymnasium as gym
         import metaworld  # noqa: F401  (registers the Meta-World/* environments)
         from metaworld.policies import ENV_POLICY_MAP
 
         # num_goals=1: MT1's pre-drawn goals are unused (every reset draws its own from the seed).
         self.env = gym.make("Meta-World/MT1", env_name=f"{task}-v3", num_goals=1,
-                            render_mode="rgb_array", camera_name=camera, width=size, height=size)
+                            render_mode="rgb_array", camera_name="corner", width=size, height=size)
         self.env.reset(seed=0)  # sets an MT1 task: goal observable, as the experts need
         self.raw = raw = self.env.unwrapped
         # Draw each reset's object and goal positions from raw.np_random (seeded per episode)
@@ -151,9 +152,6 @@ class TaskEnv:
         raw.seeded_rand_vec = True
         self.policy = ENV_POLICY_MAP[f"{task}-v3"]()
         self.horizon = raw.max_path_length
-        # The corner cameras' up axis points down: their images come out rotated by 180° (a
-        # vertical flip alone would leave them mirrored).
-        self.upside_down = raw.data.cam_xmat[raw.model.camera(camera).id][7] < 0
         self.viewer = self._open_viewer(size, fast)
 
     def _open_viewer(self, size: int, fast: bool):
@@ -198,17 +196,22 @@ class TaskEnv:
                 break
         return out
 
-    def render(self, state: np.ndarray) -> np.ndarray:
+    def render(self, state: np.ndarray, camera: str = "corner") -> np.ndarray:
         import mujoco
 
         raw = self.raw
+        cam = raw.model.camera(camera).id
+        raw.mujoco_renderer.camera_id = cam
         mujoco.mj_setState(raw.model, raw.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(raw.model, raw.data)
         for site in raw._target_site_config:  # as step() does: goal markers sit at the targets
             raw._set_pos_site(*site)
         self.viewer.make_context_current()  # one GL context per env, several per process
         img = raw.render()
-        return np.ascontiguousarray(img[::-1, ::-1] if self.upside_down else img)
+        # The corner cameras' up axis points down: their images come out rotated by 180° (a
+        # vertical flip alone would leave them mirrored).
+        upside_down = raw.data.cam_xmat[cam][7] < 0
+        return np.ascontiguousarray(img[::-1, ::-1] if upside_down else img)
 
     def close(self) -> None:
         self.env.close()
@@ -218,7 +221,7 @@ class TaskEnv:
 class _Options:
     seed: int
     tasks: tuple
-    camera: str
+    cameras: tuple  # each episode is seen from one of them (balanced, seeded)
     size: int
     frames: int
 
@@ -229,6 +232,7 @@ class _Plan:
     task: str
     kind: str  # "success" or a failure mode
     split: str
+    camera: str
 
     @property
     def name(self) -> str:
@@ -242,12 +246,19 @@ def _shuffled(block, seed: int, salt: int, i: int):
 
 
 def _plan(opts: _Options, episodes: int) -> list[_Plan]:
-    """Task, kind and split of every episode. Each depends only on the seed and the episode's
-    position, so a longer build extends a shorter one; tasks, the mix and the splits are
-    balanced within every block."""
-    return [_Plan(i, _shuffled(opts.tasks, opts.seed, 1, i),
-                  _shuffled(_KIND_BLOCK, opts.seed, 2, i),
-                  _shuffled(_SPLIT_BLOCK, opts.seed, 3, i)) for i in range(episodes)]
+    """Task, kind, split and camera of every episode. Each depends only on the seed and the
+    episodes before it, so a longer build extends a shorter one; tasks, the mix and the cameras
+    are balanced within every block, and splits within every kind (each split gets its share of
+    every failure mode, so test accuracy per mode is not left to chance)."""
+    plans, seen = [], {}
+    for i in range(episodes):
+        kind = _shuffled(_KIND_BLOCK, opts.seed, 2, i)
+        j = seen[kind] = seen.get(kind, -1) + 1  # how many of this kind came before
+        salt = 3 + 10 * (["success", *FAILURE_MODES].index(kind))
+        plans.append(_Plan(i, _shuffled(opts.tasks, opts.seed, 1, i), kind,
+                           _shuffled(_SPLIT_BLOCK, opts.seed, salt, j),
+                           _shuffled(opts.cameras, opts.seed, 4, i)))
+    return plans
 
 
 class _EpisodeMaker:
@@ -259,7 +270,7 @@ class _EpisodeMaker:
 
     def env(self, task: str) -> TaskEnv:
         if task not in self.envs:
-            self.envs[task] = TaskEnv(task, self.opts.camera, self.opts.size)
+            self.envs[task] = TaskEnv(task, self.opts.size)
         return self.envs[task]
 
     def close(self) -> None:
@@ -311,11 +322,11 @@ class _EpisodeMaker:
         said = swap_task(plan.task, self.opts.tasks, rng) if swapped else plan.task
         env = self.env(plan.task)
         extra = {"task": plan.task, "source": "metaworld", "seed": seed, "failure_mode": mode,
-                 "camera": self.opts.camera, "steps": run.steps, "instruction_task": said}
+                 "camera": plan.camera, "steps": run.steps, "instruction_task": said}
         # Only the frames kept are rendered: first and last, and K evenly spaced for the test.
         test = plan.split == "test"
         picks = np.linspace(0, run.steps, self.opts.frames if test else 2).round().astype(int)
-        images = [env.render(run.states[i]) for i in picks]
+        images = [env.render(run.states[i], plan.camera) for i in picks]
         if test:
             # the first frame at which the instruction is fulfilled; a swapped one never is
             hits = [k for k, i in enumerate(picks) if run.success_at(i)]
@@ -408,7 +419,7 @@ def _card_build(out: Path) -> dict | None:
         return None
 
 
-def build_metaworld(out, episodes: int = 200, tasks=None, camera: str = "corner",
+def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str] = "corner",
                     size: int = 224, seed: int = 0, workers: int = 2, frames: int = 16,
                     progress: bool = True) -> Path:
     """Build SP-MW at `out` (SP-RT-1 layout + card.json) and return `out`.
@@ -416,22 +427,26 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str = "corner"
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
     with the same result as an uninterrupted one; a larger `episodes` extends a finished build.
     Test-split episodes also get `frames` evenly spaced frames and `success_frame`.
+    Several cameras: each episode (before and after alike) is seen from one of them.
     """
-    if camera not in CAMERAS:
-        raise SpomError(f"unknown Meta-World camera {camera!r} (known: {', '.join(CAMERAS)})")
-    opts = _Options(seed=_check_int("seed", seed, 0), tasks=_check_tasks(tasks), camera=camera,
+    cameras = (camera,) if isinstance(camera, str) else tuple(dict.fromkeys(camera))
+    for c in cameras or ("",):
+        if c not in CAMERAS:
+            raise SpomError(f"unknown Meta-World camera {c!r} (known: {', '.join(CAMERAS)})")
+    opts = _Options(seed=_check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
                     size=_check_int("size", size, 16, 4096),
                     frames=_check_int("frames", frames, 2, 1000))
     _check_int("episodes", episodes, 0, _MAX_EPISODES)
     _check_int("workers", workers, 1)
     out = Path(out)
-    build = {"tasks": list(opts.tasks), "camera": camera, "size": opts.size, "seed": opts.seed,
+    build = {"recipe": RECIPE_VERSION, "tasks": list(opts.tasks), "camera": cameras[0] if len(cameras) == 1 else list(cameras),
+             "size": opts.size, "seed": opts.seed,
              "frames": opts.frames}
     writer = DatasetWriter(out)
     previous = _card_build(out) or {}
     if writer.info and {k: previous.get(k) for k in build} != build:
-        raise SpomError(f"{out}: holds episodes of another build (different seed, tasks, camera, "
-                        f"size or frames); use another --out folder or the original options")
+        raise SpomError(f"{out}: holds episodes of another build (different recipe, seed, tasks, "
+                        f"camera, size or frames); use another --out folder or the original options")
     card = {"name": "SP-MW", "source": "metaworld",
             "build": {"episodes": max(episodes, previous.get("episodes", 0)), **build},
             "heldout_tasks": [t for t in DEFAULT_HELDOUT_TASKS if t not in opts.tasks]}
