@@ -19,6 +19,37 @@ def _cmd_data_metaworld(a) -> None:
     print(f"wrote {out} (card: {Path(out) / 'card.json'})")
 
 
+def _recipe_config(a):
+    from spom.data.recipe import RecipeConfig
+
+    return RecipeConfig(seed=a.seed, max_episodes=a.max_episodes, max_positives=a.max_positives,
+                        split_sizes=tuple(a.split_sizes), frames=a.frames, cleansing=a.cleansing)
+
+
+def _cmd_data_rt1(a) -> None:
+    from spom.data.rt1 import build_rt1
+
+    out = build_rt1(a.source, a.out, a.format, _recipe_config(a), split=a.split, camera=a.camera,
+                    success_column=a.success_column)
+    print(f"wrote {out} (card: {Path(out) / 'card.json'})")
+
+
+def _cmd_data_lerobot(a) -> None:
+    from spom.data.lerobot import LeRobotSource
+    from spom.data.recipe import build
+
+    source = LeRobotSource(a.source, camera=a.camera, success=a.success_column)
+    out = build(source, a.out, _recipe_config(a), Path(a.source).resolve().name)
+    print(f"wrote {out} (card: {Path(out) / 'card.json'})")
+
+
+def _cmd_data_import(a) -> None:
+    from spom.data.manifest import import_manifest
+
+    out = import_manifest(a.manifest, a.out, link=a.link, default_split=a.split)
+    print(f"wrote {out} (card: {Path(out) / 'card.json'})")
+
+
 def _read(a):
     from spom.data.layout import problems_summary, read_dataset
 
@@ -116,6 +147,39 @@ def build_parser() -> argparse.ArgumentParser:
     mw.add_argument("--workers", type=int, default=2)
     mw.add_argument("--frames", type=int, default=16, help="video frames per test episode")
     mw.set_defaults(func=_cmd_data_metaworld)
+
+    def recipe_args(q):  # the SP-RT-1 recipe (spom.data.recipe)
+        q.add_argument("--source", required=True)
+        q.add_argument("--out", required=True)
+        q.add_argument("--success-column", default=None,
+                       help="frame column (value at the last frame) or episode field giving success")
+        q.add_argument("--cleansing", default=None,
+                       help="file listing source episodes whose negative label is wrong")
+        q.add_argument("--max-episodes", type=int, default=None)
+        q.add_argument("--max-positives", type=int, default=None)
+        q.add_argument("--split-sizes", type=int, nargs=3, default=[11915, 1000, 1000],
+                       metavar=("TRAIN", "VALID", "TEST"), help="proportions, scaled to the total")
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--frames", type=int, default=0, help="evenly spaced video frames per episode")
+
+    rt = data.add_parser("rt1", help="SP-RT-1 from RT-1 (fractal20220817_data), RLDS or LeRobot")
+    recipe_args(rt)
+    rt.add_argument("--format", choices=["rlds", "lerobot"], default="rlds")
+    rt.add_argument("--split", default="train", help="RLDS split to read")
+    rt.add_argument("--camera", default="observation.images.image", help="LeRobot camera key")
+    rt.set_defaults(func=_cmd_data_rt1)
+
+    lr = data.add_parser("lerobot", help="success prediction data from any LeRobot dataset")
+    recipe_args(lr)
+    lr.add_argument("--camera", required=True, help="camera key, e.g. observation.images.top")
+    lr.set_defaults(func=_cmd_data_lerobot)
+
+    im = data.add_parser("import", help="your own data from a CSV / JSON-lines manifest")
+    im.add_argument("--manifest", required=True)
+    im.add_argument("--out", required=True)
+    im.add_argument("--link", action="store_true", help="symlink images instead of copying")
+    im.add_argument("--split", default="test", help="split of rows without one")
+    im.set_defaults(func=_cmd_data_import)
 
     def dataset_args(q):
         q.add_argument("--data", required=True, help="dataset folder (SP-RT-1 or SP-HSR layout)")

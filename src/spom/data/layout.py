@@ -155,8 +155,9 @@ class DatasetWriter:
 
     FLUSH_EVERY_S = 1.0  # rewriting info.json per episode would cost O(n²) over a large build
 
-    def __init__(self, root):
+    def __init__(self, root, link: bool = False):
         self.root = Path(root)
+        self.link = link  # image files are symlinked instead of copied
         self.root.mkdir(parents=True, exist_ok=True)
         self.info_path = self.root / "info.json"
         self.info: dict = _read_info(self.info_path) if self.info_path.exists() else {}
@@ -180,7 +181,8 @@ class DatasetWriter:
 
     def write(self, name: str, split: str, instruction: str, before, after, label: bool | None,
               extra: dict | None = None, frames=()) -> None:
-        """before/after/frames: RGB uint8 arrays (written as JPEG) or image files (copied as is)."""
+        """before/after/frames: RGB uint8 arrays (written as JPEG), image files (copied as is) or
+        encoded JPEG/PNG bytes (written as is)."""
         if split not in SPLITS:
             raise SpomError(f"unknown split {split!r} (expected one of {', '.join(SPLITS)})")
         final = self.root / split / name
@@ -188,12 +190,12 @@ class DatasetWriter:
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
-        _put_image(before, tmp / "0")
-        _put_image(after, tmp / "1")
+        _put_image(before, tmp / "0", self.link)
+        _put_image(after, tmp / "1", self.link)
         if len(frames):
             (tmp / "frames").mkdir()
             for i, f in enumerate(frames):
-                _put_image(f, tmp / "frames" / f"{i:03d}")
+                _put_image(f, tmp / "frames" / f"{i:03d}", self.link)
         replace_dir(tmp, final)
         self.info[name] = {"description": instruction, "succeeded": label, **(extra or {})}
         if time.monotonic() - self._flushed_at > self.FLUSH_EVERY_S:
@@ -205,9 +207,16 @@ class DatasetWriter:
         self._flushed_at = time.monotonic()
 
 
-def _put_image(img, stem: Path) -> None:
+def _put_image(img, stem: Path, link: bool = False) -> None:
     if isinstance(img, (str, Path)):
-        shutil.copyfile(img, stem.with_suffix(Path(img).suffix.lower()))
+        target = stem.with_suffix(Path(img).suffix.lower())
+        if link:
+            target.symlink_to(Path(img).resolve())
+        else:
+            shutil.copyfile(img, target)
+    elif isinstance(img, bytes):  # an encoded image (e.g. an RLDS frame), kept byte for byte
+        suffix = ".png" if img.startswith(b"\x89PNG") else ".jpg"
+        stem.with_suffix(suffix).write_bytes(img)
     else:
         save_jpeg(img, stem.with_suffix(".jpg"))
 

@@ -1,0 +1,160 @@
+"""A user's own data: a CSV or JSON-lines manifest of (instruction, before, after, label) rows.
+
+Optional columns: split (train/valid/test; rows without one go to `default_split`), task; any
+other column is kept in the episode's info entry. Relative image paths resolve against the
+manifest's folder. A row without a label (no column, or an empty cell) is unlabelled: such a
+dataset serves `spom predict` and `spom eval --no-labels` only. Every row is checked before
+anything is written, so a bad manifest leaves the output folder as it was.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from PIL import Image
+from tqdm import tqdm
+
+from spom.data.card import CARD_NAME, write_card
+from spom.data.images import IMAGE_SUFFIXES
+from spom.data.layout import SPLITS, DatasetWriter
+from spom.errors import SpomError
+
+REQUIRED = ("instruction", "before", "after")
+_TRUE, _FALSE = {"true", "1", "yes", "success", "succeeded"}, {"false", "0", "no", "failure", "failed"}
+
+
+@dataclass
+class Row:
+    line: int
+    instruction: str
+    before: Path
+    after: Path
+    label: bool | None
+    split: str
+    extra: dict
+
+
+def _label(value, where: str) -> bool | None:
+    if value is None or (isinstance(value, str) and not value.strip()):
+        return None
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, (int, float)) and value in (0, 1):
+        return bool(value)
+    if isinstance(value, str) and value.strip().lower() in _TRUE | _FALSE:
+        return value.strip().lower() in _TRUE
+    raise SpomError(f"{where}: label {value!r} is not a boolean (true/false, 1/0, yes/no)")
+
+
+def _records(path: Path):
+    """(line number, dict) per row."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        raise SpomError(f"{path}: cannot read manifest ({e})") from None
+    if path.suffix.lower() == ".jsonl":
+        for n, line in enumerate(text.splitlines(), 1):
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise SpomError(f"{path} line {n}: not valid JSON ({e.msg})") from None
+            if not isinstance(rec, dict):
+                raise SpomError(f"{path} line {n}: expected a JSON object")
+            yield n, rec
+    elif path.suffix.lower() == ".csv":
+        reader = csv.DictReader(text.splitlines())
+        missing = [c for c in REQUIRED if c not in (reader.fieldnames or [])]
+        if missing:
+            raise SpomError(f"{path}: no column {', '.join(missing)} (header: "
+                            f"{', '.join(reader.fieldnames or []) or 'empty'})")
+        for rec in reader:
+            if None in rec:
+                raise SpomError(f"{path} line {reader.line_num}: more cells than header columns")
+            yield reader.line_num, rec
+    else:
+        raise SpomError(f"{path}: manifest must be .csv or .jsonl")
+
+
+def _image(value, base: Path, where: str) -> Path:
+    if not isinstance(value, str) or not value.strip():
+        raise SpomError(f"{where}: empty image path")
+    p = Path(value.strip())
+    p = p if p.is_absolute() else base / p
+    if not p.is_file():
+        raise SpomError(f"{where}: image file not found: {p}")
+    if p.suffix.lower() not in IMAGE_SUFFIXES:
+        raise SpomError(f"{where}: {p.name} is not an image file ({', '.join(sorted(IMAGE_SUFFIXES))})")
+    try:
+        with Image.open(p) as img:
+            img.verify()
+    except Exception as e:  # PIL raises many types for corrupt files
+        raise SpomError(f"{where}: {p} is not a readable image ({type(e).__name__})") from None
+    return p
+
+
+def read_manifest(path, default_split: str = "test") -> list[Row]:
+    path = Path(path)
+    if not path.is_file():
+        raise SpomError(f"{path}: manifest not found")
+    if default_split not in SPLITS:
+        raise SpomError(f"--split must be one of {', '.join(SPLITS)} (got {default_split!r})")
+    rows = []
+    for n, rec in _records(path):
+        where = f"{path} line {n}"
+        missing = [c for c in REQUIRED if c not in rec]
+        if missing:
+            raise SpomError(f"{where}: no field {', '.join(missing)}")
+        text = rec["instruction"]
+        if not isinstance(text, str) or not text.strip():
+            raise SpomError(f"{where}: empty instruction")
+        split = rec.get("split")
+        split = default_split if split is None or split == "" else split
+        if split not in SPLITS:
+            raise SpomError(f"{where}: split {split!r} is not one of {', '.join(SPLITS)}")
+        extra = {k: v for k, v in rec.items()
+                 if k not in (*REQUIRED, "label", "split") and v not in (None, "")}
+        rows.append(Row(n, text.strip(), _image(rec["before"], path.parent, f"{where} (before)"),
+                        _image(rec["after"], path.parent, f"{where} (after)"),
+                        _label(rec.get("label"), where), split, extra))
+    if not rows:
+        raise SpomError(f"{path}: manifest has no rows")
+    return rows
+
+
+def import_manifest(manifest, out, link: bool = False, default_split: str = "test",
+                    progress: bool = True) -> Path:
+    """Write the manifest's rows at `out` in the SP-RT-1 layout (episode<N> for row N, from 0),
+    with card.json. Images are copied, or symlinked with link=True. Rerunning continues."""
+    manifest, out = Path(manifest), Path(out)
+    rows = read_manifest(manifest, default_split)
+    build = {"manifest": str(manifest.resolve()),
+             "sha256": hashlib.sha256(manifest.read_bytes()).hexdigest(), "link": link,
+             "default_split": default_split}
+    writer = DatasetWriter(out, link=link)
+    try:
+        previous = json.loads((out / CARD_NAME).read_text()).get("build")
+    except (OSError, ValueError, AttributeError):
+        previous = None
+    if writer.info and previous != build:
+        raise SpomError(f"{out}: holds another import (other manifest, contents or options); "
+                        "use another --out folder")
+    card = {"name": manifest.stem, "source": "manifest", "build": build}
+    writer.flush()
+    write_card(out, card)
+    try:
+        for i, r in enumerate(tqdm(rows, desc="import", unit="episode", disable=not progress)):
+            name = f"episode{i}"
+            if writer.has(name):
+                continue
+            writer.write(name, r.split, r.instruction, r.before, r.after, r.label,
+                         {**r.extra, "manifest_line": r.line})
+    finally:
+        writer.flush()
+    write_card(out, card)
+    return out
