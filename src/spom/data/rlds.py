@@ -20,7 +20,7 @@ from pathlib import Path
 from PIL import Image
 
 from spom.data.recipe import SourceEpisode
-from spom.data.tfrecord import Example, iter_records, read_record_at
+from spom.data.tfrecord import Example, read_record_at
 from spom.errors import SpomError
 
 IMAGE = "steps/observation/image"
@@ -125,13 +125,23 @@ class RLDSSource:
     def scan(self):
         index = 0
         for shard in self.shards:
-            for record, (offset, data) in enumerate(iter_records(shard)):
-                where = f"{shard}: episode {index} (record {record})"
-                ex = self._episode(data, where)
-                yield self._describe_episode(ex, where, index,
-                                             {"source_shard": shard.name, "source_record": record,
-                                              "source_offset": offset})
-                index += 1
+            try:
+                f = open(shard, "rb")
+            except OSError as e:
+                raise SpomError(f"{shard}: cannot open ({e.strerror})") from None
+            with f:  # one record in memory at a time
+                record = 0
+                while True:
+                    offset = f.tell()
+                    where = f"{shard}: episode {index} (record {record})"
+                    data = read_record_at(f, where)
+                    if data is None:
+                        break
+                    yield self._describe_episode(self._episode(data, where), where, index, {
+                        "source_shard": shard.name, "source_record": record,
+                        "source_offset": offset})
+                    index += 1
+                    record += 1
 
     def _describe_episode(self, ex: Example, where: str, index: int, loc: dict) -> SourceEpisode:
         missing = [k for k in (self.image_key, REWARD, IS_FIRST, IS_LAST) if k not in ex]
@@ -175,7 +185,7 @@ class RLDSSource:
         try:
             with open(shard, "rb") as f:
                 f.seek(ep.where["source_offset"])
-                data = read_record_at(f, str(shard), record)
+                data = read_record_at(f, where)
         except OSError as e:
             raise SpomError(f"{where}: cannot read ({e.strerror})") from None
         if data is None:

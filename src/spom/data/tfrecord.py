@@ -41,13 +41,12 @@ def masked_crc32c(data) -> int:
     return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
 
 
-def read_record_at(f, name: str, index: int) -> bytes | None:
+def read_record_at(f, where: str) -> bytes | None:
     """The record starting at f's position, CRCs checked; None at a clean end of file.
-    `name`/`index` only label errors."""
+    `where` ("<file>: episode 3 (record 1)") starts error messages."""
     header = f.read(_HEADER.size)
     if not header:
         return None
-    where = f"{name}: record {index}"
     if len(header) < _HEADER.size:
         raise SpomError(f"{where}: truncated record header ({len(header)} of 12 bytes)")
     length, length_crc = _HEADER.unpack(header)
@@ -75,7 +74,7 @@ def iter_records(path):
         index = 0
         while True:
             offset = f.tell()
-            data = read_record_at(f, str(path), index)
+            data = read_record_at(f, f"{path}: record {index}")
             if data is None:
                 return
             yield offset, data
