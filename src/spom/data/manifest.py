@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,7 +69,7 @@ def _records(path: Path):
                 raise SpomError(f"{path} line {n}: expected a JSON object")
             yield n, rec
     elif path.suffix.lower() == ".csv":
-        reader = csv.DictReader(text.splitlines())
+        reader = csv.DictReader(io.StringIO(text, newline=""))  # quoted cells may span lines
         missing = [c for c in REQUIRED if c not in (reader.fieldnames or [])]
         if missing:
             raise SpomError(f"{path}: no column {', '.join(missing)} (header: "

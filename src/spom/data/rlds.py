@@ -190,10 +190,9 @@ class RLDSSource:
             raise SpomError(f"{where}: cannot read ({e.strerror})") from None
         if data is None:
             raise SpomError(f"{where}: record missing (the shard changed since it was scanned)")
-        images = self._episode(data, where).bytes_list(self.image_key)
+        images = self._episode(data, where).bytes_list(self.image_key, picks)
         out = []
-        for i in picks:
-            img = images[i]
+        for i, img in zip(picks, images):
             try:
                 with Image.open(io.BytesIO(img)) as im:
                     fmt = im.format

@@ -183,9 +183,11 @@ class Example:
         """Number of values of a bytes feature, without copying them."""
         return sum(1 for lst in self._list(key, 1, "bytes") for n, _, _ in _fields(lst) if n == 1)
 
-    def bytes_list(self, key: str) -> list[bytes]:
-        return [bytes(v) for lst in self._list(key, 1, "bytes") for n, w, v in _fields(lst)
-                if n == 1 and w == 2]
+    def bytes_list(self, key: str, picks=None) -> list[bytes]:
+        """All values, or those at positions `picks` (copying only those)."""
+        views = [v for lst in self._list(key, 1, "bytes") for n, w, v in _fields(lst)
+                 if n == 1 and w == 2]
+        return [bytes(views[i]) for i in (range(len(views)) if picks is None else picks)]
 
     def float_list(self, key: str) -> np.ndarray:
         parts = []
