@@ -217,3 +217,16 @@ def test_missing_feature_and_missing_shards(rt1, tmp_path, capsys):
     next(folder.glob("*-00001-of-00002")).unlink()
     code, err = _run_cli(src, tmp_path / "out", capsys)
     assert code == 2 and "incomplete shard set" in err
+
+
+def test_cli_options_caps_splits_and_frames(rt1, tmp_path, capsys):
+    root, _ = rt1
+    code = main(["data", "rt1", "--source", str(root), "--out", str(tmp_path / "o"), "--frames", "16",
+                 "--max-episodes", "4", "--max-positives", "2", "--split-sizes", "2", "1", "1", "--seed", "5"])
+    assert code == 0 and "card.json" in capsys.readouterr().out
+    ds = read_dataset(tmp_path / "o", strict=True)
+    assert [len(ds.split(s)) for s in ("train", "valid", "test")] == [2, 1, 1]
+    assert sum(e.label for e in ds.all_episodes()) == 2
+    assert all(len(e.frames) == 16 for e in ds.all_episodes())
+    card = json.loads((tmp_path / "o/card.json").read_text())
+    assert card["build"]["max_positives"] == 2 and card["splits"]["valid"]["episodes"] == 1
