@@ -4,8 +4,8 @@ Synthetic data of realistic size: 256x320 photo-like JPEG frames (RLDS) or H.264
 a few hundred steps per episode. For each reader: the metadata scan (what a build reads of every
 source episode), first+last frame reads, 16-frame reads, and a whole SP-RT-1 build. Peak memory
 of each step, run again in a fresh process: growth of its peak RSS (which counts what pyarrow and
-FFmpeg allocate) and the tracemalloc peak (Python objects only), beside the size of one episode and of the largest source file (bounded
-memory: the first, not the second).
+FFmpeg allocate) and the tracemalloc peak (Python objects only), beside the size of one episode
+and of the largest source file (bounded memory: the first, not the second).
 
     python benchmarks/bench_readers.py [--quick]
 """

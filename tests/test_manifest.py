@@ -83,3 +83,14 @@ def test_missing_column(images, tmp_path, capsys):
     manifest.write_text("instruction,before_image,after,label\nx,shots/0.png,shots/1.png,1\n")
     code, err = _run(capsys, "--manifest", manifest, "--out", tmp_path / "out")
     assert code == 2 and "runs.csv: no column before (header: instruction, before_image, after, label)" in err
+
+
+def test_training_refuses_unlabelled_rows(images, tmp_path, capsys):
+    manifest = tmp_path / "m.jsonl"
+    rows = [{"instruction": "open the drawer", "before": str(images / "0.png"), "after": str(images / "1.png"),
+             "split": split, "label": label} for split, label in (("train", True), ("train", None), ("valid", 0))]
+    manifest.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert _run(capsys, "--manifest", manifest, "--out", tmp_path / "d")[0] == 0
+    code = main(["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "run")])
+    err = error_line(capsys.readouterr().err)
+    assert code == 2 and "train episode episode1 has no label" in err

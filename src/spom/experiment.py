@@ -9,6 +9,7 @@ from pathlib import Path
 from spom.atomic import atomic_write_json
 from spom.checkpoint import copy_checkpoint, save_checkpoint
 from spom.data.layout import Dataset, fingerprint
+from spom.errors import SpomError
 from spom.evaluate import episode_report, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
 from spom.features.table import Encoders, episode_features
@@ -41,7 +42,10 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
               progress: bool = True, log=print) -> dict:
     out = Path(out)
     for required in ("train", "valid"):  # say so before any work
-        ds.split(required)
+        unlabelled = [e.id for e in ds.split(required) if e.label is None]
+        if unlabelled:
+            raise SpomError(f"{ds.root}: {required} episode {unlabelled[0]} has no label "
+                            "('succeeded' is null); unlabelled data serves predict and eval --no-labels")
     preset = resolve_representation(preset, ds)
     tables, encoders, cache = load_tables(ds, preset, cache_dir, progress=progress)
     log(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"

@@ -177,7 +177,7 @@ class LeRobotSource:
     def describe(self) -> dict:
         return {"format": "lerobot", "path": str(self.root.resolve()), "version": self.version,
                 "camera": self.camera, "success": list(self.success),
-                "episodes": len(self.episodes)}
+                "episodes": len(self.episodes), "frames": self.info.get("total_frames")}
 
     def total(self) -> int:
         return len(self.episodes)

@@ -15,6 +15,7 @@ continues where it stopped and ends with the same files.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from dataclasses import asdict, dataclass, field
@@ -204,6 +205,12 @@ def build(source: Source, out, config: RecipeConfig, name: str, progress: bool =
     out = Path(out)
     build_opts = {**asdict(config), "split_sizes": list(config.split_sizes),
                   "source": source.describe()}
+    if config.cleansing:  # its contents, not only its name, decide the build
+        try:
+            digest = hashlib.sha256(Path(config.cleansing).read_bytes()).hexdigest()
+        except OSError as e:
+            raise SpomError(f"{config.cleansing}: cannot read cleansing file ({e.strerror})") from None
+        build_opts["cleansing_sha256"] = digest
     writer = DatasetWriter(out)
     if writer.info and _card_build(out) != build_opts:
         raise SpomError(f"{out}: holds episodes of another build (other source or options); "
