@@ -137,9 +137,11 @@ class RLDSSource:
                     data = read_record_at(f, where)
                     if data is None:
                         break
-                    yield self._describe_episode(self._episode(data, where), where, index, {
+                    ep = self._describe_episode(self._episode(data, where), where, index, {
                         "source_shard": shard.name, "source_record": record,
                         "source_offset": offset})
+                    del data  # before the next read: one episode in memory, not two
+                    yield ep
                     index += 1
                     record += 1
 
