@@ -55,11 +55,12 @@ def _sources(tmp: Path) -> dict:
             "lerobot-v3.0": lambda: LeRobotSource(tmp / "v30", "observation.images.image")}
 
 
-def _steps(make, tmp: Path, name: str) -> dict:
+def _steps(make, tmp: Path, name: str, scanned: bool = True) -> dict:
+    """The measured steps; the frame reads need the episodes scanned first (not measured)."""
     from spom.data.recipe import RecipeConfig, build, picks_for
 
     src = make()
-    index = list(src.scan())
+    index = list(src.scan()) if scanned else []
     k = [0]
 
     def build_once():
@@ -75,7 +76,7 @@ def _steps(make, tmp: Path, name: str) -> dict:
 
 def _child(name: str, step: str, tmp: str) -> None:
     """Run one step in this fresh process; print its peak RSS growth and Python peak (MB)."""
-    fn = _steps(_sources(Path(tmp))[name], Path(tmp), name)[step]
+    fn = _steps(_sources(Path(tmp))[name], Path(tmp), name, scanned=step.startswith(("first", "16")))[step]
     Path("/proc/self/clear_refs").write_text("5")  # VmHWM := VmRSS: the peak from here on
     before = _rss_mb("VmRSS")
     tracemalloc.start()
