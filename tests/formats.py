@@ -101,6 +101,12 @@ def rlds_order(episodes: list, shards: int = 2) -> list:
     return [ep for i in range(shards) for ep in episodes[i::shards]]
 
 
+def _png(rgb: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG")
+    return buf.getvalue()
+
+
 def encode_mp4(path: Path, frames: list[np.ndarray], fps: int) -> None:
     import av
 
@@ -119,9 +125,10 @@ def encode_mp4(path: Path, frames: list[np.ndarray], fps: int) -> None:
 
 def write_lerobot(root, episodes: list[dict], version: str = "v2.1", fps: int = 10,
                   camera: str = "observation.images.image", reward_column: str | None = "next.reward",
-                  success_field: str | None = None) -> Path:
+                  success_field: str | None = None, images_in_parquet: bool = False) -> Path:
     """A LeRobot dataset: frame rows with episode_index, frame_index, timestamp, task_index,
-    index, next.done and the reward column; one mp4 per episode (v2.1) or one for all (v3.0)."""
+    index, next.done and the reward column; one mp4 per episode (v2.1) or one for all (v3.0),
+    or (images_in_parquet) an "image" feature: PNG bytes in the frame rows, no video."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -130,7 +137,8 @@ def write_lerobot(root, episodes: list[dict], version: str = "v2.1", fps: int = 
     tasks = sorted({ep["instruction"] for ep in episodes})
     h, w = episodes[0]["frames"][0].shape[:2]
     v3 = version.startswith("v3")
-    features = {camera: {"dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channel"],
+    features = {camera: {"dtype": "image" if images_in_parquet else "video", "shape": [h, w, 3],
+                         "names": ["height", "width", "channel"],
                          "info": {"video.fps": fps, "video.codec": "h264"}},
                 "observation.state": {"dtype": "float32", "shape": [2], "names": None},
                 "timestamp": {"dtype": "float32", "shape": [1], "names": None},
@@ -152,6 +160,8 @@ def write_lerobot(root, episodes: list[dict], version: str = "v2.1", fps: int = 
                  "next.done": [False] * (n - 1) + [True]}
         if reward_column:
             table[reward_column] = [float(r) for r in ep["rewards"]]
+        if images_in_parquet:  # as Hugging Face datasets stores an Image feature
+            table[camera] = [{"bytes": _png(f), "path": None} for f in ep["frames"]]
         meta = {"episode_index": e, "tasks": [ep["instruction"]], "length": n}
         if success_field:
             meta[success_field] = bool(max(ep["rewards"]) == 1)
@@ -167,7 +177,8 @@ def write_lerobot(root, episodes: list[dict], version: str = "v2.1", fps: int = 
             path = root / f"data/chunk-000/episode_{e:06d}.parquet"
             path.parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(pa.table(table), path)
-            encode_mp4(root / f"videos/chunk-000/{camera}/episode_{e:06d}.mp4", ep["frames"], fps)
+            if not images_in_parquet:
+                encode_mp4(root / f"videos/chunk-000/{camera}/episode_{e:06d}.mp4", ep["frames"], fps)
         metas.append(meta)
         index += n
     info = {"codebase_version": version, "robot_type": "google_robot", "fps": fps,

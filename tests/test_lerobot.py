@@ -124,3 +124,16 @@ def test_missing_video_stops_with_whole_episodes_kept(tmp_path, capsys):
     video.write_bytes(kept)  # the build continues where it stopped
     code, _ = _build(capsys, "lerobot", "--source", str(root), "--camera", CAMERA, "--out", str(tmp_path / "o"))
     assert code == 0 and len(read_dataset(tmp_path / "o", strict=True).all_episodes()) == 4
+
+
+def test_image_camera_frames_come_from_the_parquet_rows(tmp_path, capsys):
+    eps = _episodes(3)
+    root = write_lerobot(tmp_path / "img", eps, images_in_parquet=True)
+    assert not (root / "videos").exists()
+    code, _ = _build(capsys, "lerobot", "--source", str(root), "--camera", CAMERA, "--out", str(tmp_path / "o"))
+    assert code == 0
+    for ep in read_dataset(tmp_path / "o", strict=True).all_episodes():
+        src = eps[ep.extra["source_episode"]]
+        assert ep.before.suffix == ".png"  # the stored bytes, kept as they are: lossless
+        assert (np.asarray(Image.open(ep.before)) == src["frames"][0]).all()
+        assert (np.asarray(Image.open(ep.after)) == src["frames"][-1]).all()

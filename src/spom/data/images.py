@@ -78,6 +78,21 @@ def load_rgb(image, name: str | None = None) -> np.ndarray:
         raise SpomError(f"{name}: not a readable image ({e})") from None
 
 
+def check_encoded(data: bytes, name: str) -> bytes:
+    """JPEG or PNG bytes that decode (stored as they are), or SpomError naming the image."""
+    import io
+
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            fmt = img.format
+            img.load()
+    except Exception as e:  # PIL raises many types for corrupt data
+        raise SpomError(f"{name} is not readable ({type(e).__name__})") from None
+    if fmt not in ("JPEG", "PNG"):
+        raise SpomError(f"{name} is {fmt}, not JPEG or PNG")
+    return data
+
+
 def save_jpeg(rgb: np.ndarray, path: Path, quality: int = 95) -> None:
     """Deterministic JPEG write (same pixels → same bytes)."""
     Image.fromarray(rgb).save(path, format="JPEG", quality=quality)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from spom.data.images import check_encoded
 from spom.data.recipe import SourceEpisode
 from spom.errors import SpomError
 
@@ -284,7 +285,7 @@ def _image_bytes(cell, where: str) -> bytes:
     data = cell.get("bytes") if isinstance(cell, dict) else cell
     if not isinstance(data, bytes) or not data:
         raise SpomError(f"{where}: no image bytes")
-    return data
+    return check_encoded(data, where)
 
 
 def decode_frames(path: Path, times: list[float], fps: float, where: str) -> list[np.ndarray]:

@@ -12,13 +12,11 @@ as int64).
 
 from __future__ import annotations
 
-import io
 import json
 import re
 from pathlib import Path
 
-from PIL import Image
-
+from spom.data.images import check_encoded
 from spom.data.recipe import SourceEpisode
 from spom.data.tfrecord import Example, read_record_at
 from spom.errors import SpomError
@@ -193,15 +191,4 @@ class RLDSSource:
         if data is None:
             raise SpomError(f"{where}: record missing (the shard changed since it was scanned)")
         images = self._episode(data, where).bytes_list(self.image_key, picks)
-        out = []
-        for i, img in zip(picks, images):
-            try:
-                with Image.open(io.BytesIO(img)) as im:
-                    fmt = im.format
-                    im.load()
-            except Exception as e:  # PIL raises many types for corrupt data
-                raise SpomError(f"{where}: step {i} image is not readable ({type(e).__name__})") from None
-            if fmt not in ("JPEG", "PNG"):
-                raise SpomError(f"{where}: step {i} image is {fmt}, not JPEG or PNG")
-            out.append(img)
-        return out
+        return [check_encoded(img, f"{where}: step {i} image") for i, img in zip(picks, images)]
