@@ -174,6 +174,8 @@ def _run_cli(src, out, capsys):
 @pytest.mark.parametrize("damage, message", [
     (lambda b: b[:-100], r"episode 5 \(record 2\): truncated record"),
     (lambda b: b[:40] + bytes([b[40] ^ 0xFF]) + b[41:], r"episode 3 \(record 0\): bad CRC of the record data"),
+    (lambda b: bytes([b[0] ^ 0x01]) + b[1:], r"episode 3 \(record 0\): bad CRC of the record length"),
+    (lambda b: b + b"\x00" * 5, r"episode 6 \(record 3\): truncated record header \(5 of 12 bytes\)"),
 ])
 def test_corrupt_shards_are_one_clear_line(rt1, tmp_path, capsys, damage, message):
     src, shard = _corrupt_copy(rt1, tmp_path, lambda p: p.write_bytes(damage(p.read_bytes())))
