@@ -129,8 +129,8 @@ def plan(episodes: list[SourceEpisode], config: RecipeConfig, cleansed: set[int]
     if config.max_episodes is not None and config.max_positives is not None:
         pos = pos[:config.max_episodes]  # positives as asked, negatives fill the rest
         neg = neg[:config.max_episodes - len(pos)]
-    chosen = set(id(e) for e in pos + neg)
-    picked = [e for e in order if id(e) in chosen]
+    chosen = {e.index for e in pos + neg}
+    picked = [e for e in order if e.index in chosen]
     if config.max_episodes is not None:
         picked = picked[:config.max_episodes]
     n_train, n_valid, _ = split_counts(len(picked), config.split_sizes)
