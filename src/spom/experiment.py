@@ -22,10 +22,11 @@ VARIANT_NAMES = {"contrastive": "λ-Repformer", "after_only": "instruction+after
 
 
 def resolve_representation(preset: Preset, ds: Dataset) -> Preset:
-    """NR needs narrative text; a dataset without it trains on SR/AR alone (and says so)."""
+    """NR needs narrative text: a configured narrator, or a dataset whose every episode has both
+    narrative fields (null ones are recorded narrator failures). Otherwise SR/AR alone (and says so)."""
     rep = preset.representation
-    if rep.nr and not all(e.extra.get("narrative_before") and e.extra.get("narrative_after")
-                          for e in ds.all_episodes()):
+    if rep.nr and not rep.narrator and not all("narrative_before" in e.extra and "narrative_after" in e.extra
+                                               for e in ds.all_episodes()):
         rep = rep.without_nr()
     return dataclasses.replace(preset, representation=rep)
 
@@ -46,6 +47,10 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
     tables, encoders, cache = load_tables(ds, preset, cache_dir, progress=progress)
     log(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"
         + (f", {cache.stats['corrupt']} corrupt entries recomputed" if cache.stats["corrupt"] else ""))
+    if preset.representation.nr:
+        missing = sum(t.narratives_missing for t in tables.values())
+        log(f"narratives: {missing} of {2 * sum(len(t) for t in tables.values())} images have none "
+            "(narrative missing: zero NR features)")
     train_tasks = [e.task for e in ds.split("train")]
     test_eps = ds.splits.get("test")
     meta_base = {"backbones": encoders.ids(), "threshold": THRESHOLD,

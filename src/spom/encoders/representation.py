@@ -3,12 +3,19 @@
 A source is "<backbone>:<output>", e.g. "efficientnet-lite0:grid". Each image becomes the token
 sequence [SR sources…, AR sources…, NR sources…]; NR sources embed the image's narrative text
 (episode fields `narrative_before` / `narrative_after`), so they are used only when a dataset
-carries narratives. Each source gets its own Linear to the decoder width (DESIGN.md §1).
+carries narratives or a `narrator` is configured. Each source gets its own Linear to the decoder
+width (DESIGN.md §1).
+
+`narrator` (e.g. "hf:Salesforce/instructblip-vicuna-7b", "openai:gpt-4o", see
+encoders/narrators.py) describes every image at train and predict time, through the narrative
+cache; without one, narratives come from the dataset (`spom narrate` writes them) and, at
+predict time, from the caller. An image whose narration failed has "narrative missing": its NR
+features are zero (features/table.py).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 SLOTS = ("sr", "ar", "nr")
 
@@ -22,6 +29,7 @@ class RepresentationConfig:
     # k×k average pooling of grid sources (14×14 → 7×7 at k=2): the decoder's cost grows with
     # tokens squared, and 2 CPU cores cannot afford 196 grid tokens per image.
     grid_pool: int = 2
+    narrator: str | None = None
 
     def image_sources(self) -> list[str]:
         return self.sr + self.ar
@@ -33,12 +41,15 @@ class RepresentationConfig:
         return _unique(split_source(s)[0] for s in self.language + self.nr)
 
     def without_nr(self) -> "RepresentationConfig":
-        return RepresentationConfig(self.sr, self.ar, [], self.language, self.grid_pool)
+        return replace(self, nr=[], narrator=None)
 
     def used(self) -> dict:
         """What a model really used, for predict/eval outputs."""
-        return {"SR": list(self.sr), "AR": list(self.ar), "NR": list(self.nr),
+        used = {"SR": list(self.sr), "AR": list(self.ar), "NR": list(self.nr),
                 "language": list(self.language)}
+        if self.narrator:
+            used["narrator"] = self.narrator
+        return used
 
     def to_dict(self) -> dict:
         return asdict(self)

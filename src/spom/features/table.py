@@ -29,6 +29,7 @@ class FeatureTable:
     instructions: list[str]  # the U distinct instructions
     instr_idx: torch.Tensor  # N, index into instructions
     labels: torch.Tensor | None  # N (1 = success) or None when unlabelled
+    narratives_missing: int = 0  # images whose NR features are zero (no narrative)
 
     def __len__(self) -> int:
         return len(self.instr_idx)
@@ -40,11 +41,19 @@ class Encoders:
     def __init__(self, rep: RepresentationConfig):
         self.rep = rep
         self._made: dict[str, Backbone] = {}
+        self._narrator = None
 
     def get(self, name: str) -> Backbone:
         if name not in self._made:
             self._made[name] = create_backbone(name)
         return self._made[name]
+
+    def narrator(self):
+        if self._narrator is None:
+            from spom.encoders.narrators import create_narrator
+
+            self._narrator = create_narrator(self.rep.narrator)
+        return self._narrator
 
     def ids(self) -> dict[str, str]:
         return {n: self.get(n).id for n in self.rep.image_backbones() + self.rep.text_backbones()}
@@ -90,37 +99,88 @@ def _text_sources(encoders: Encoders, texts: list[str], sources: list[str], cach
     return out, torch.cat(masks, dim=1)
 
 
+def _narratives(encoders: Encoders, instructions, befores, afters, narratives, cache, progress,
+                missing_ok: bool) -> tuple[list, list]:
+    """Before and after texts per sample (None: narrative missing). Texts the caller lacks come
+    from the configured narrator (through the narrative cache), else are an error unless
+    missing_ok (a dataset that recorded the narrator's failures)."""
+    pairs = narratives if narratives is not None else [(None, None)] * len(instructions)
+    texts = [[b or None for b, _ in pairs], [a or None for _, a in pairs]]
+    for i, pair in enumerate(zip(*texts)):
+        if any(t is not None and not isinstance(t, str) for t in pair):
+            raise SpomError(f"sample {i}: narrative_before / narrative_after must be text or null")
+    gaps = [(side, i) for side in (0, 1) for i in range(len(pairs)) if texts[side][i] is None]
+    if gaps and encoders.rep.narrator:
+        from spom.features.narratives import NarrativeCache, narrate_images, narrative_cache_dir
+
+        ncache = NarrativeCache(narrative_cache_dir(cache.root)) if cache is not None else None
+        images = [(befores, afters)[side][i] for side, i in gaps]
+        done = narrate_images(encoders.narrator(), images, [instructions[i] for _, i in gaps], ncache,
+                              progress=progress)
+        for (side, i), text in zip(gaps, done.texts):
+            texts[side][i] = text
+    elif gaps and not missing_ok:
+        raise SpomError("this model uses narratives (NR): give narrative_before/narrative_after for every sample")
+    return texts[0], texts[1]
+
+
+def _nr_sources(encoders: Encoders, texts: list, cache, progress) -> dict[str, torch.Tensor]:
+    """NR features; a missing narrative gets zero vectors, which the source's Linear maps to its
+    bias alone: one fixed "no narrative" token the decoder learns to read as such."""
+    present = [i for i, t in enumerate(texts) if t is not None]
+    out, _ = _text_sources(encoders, [texts[i] for i in present], encoders.rep.nr, cache, progress) \
+        if present else ({}, None)
+    full = {}
+    for src in encoders.rep.nr:
+        name, output = split_source(src)
+        shape = tuple(out[src].shape[1:]) if src in out else encoders.get(name).outputs[output]
+        if not all(shape):
+            raise SpomError(f"NR source {src}: no narrative to embed and its size is unknown")
+        full[f"nr:{src}"] = torch.zeros(len(texts), *shape)
+        if src in out:
+            full[f"nr:{src}"][present] = out[src]
+    return full
+
+
 def build_features(encoders: Encoders, instructions: list[str], befores: list, afters: list,
-                   labels: list | None = None, narratives: list[tuple[str, str]] | None = None,
-                   cache: FeatureCache | None = None, progress: bool = True) -> FeatureTable:
+                   labels: list | None = None, narratives: list[tuple[str | None, str | None]] | None = None,
+                   cache: FeatureCache | None = None, progress: bool = True,
+                   missing_ok: bool = False) -> FeatureTable:
     """befores/afters: image paths, PIL images or arrays. narratives: (before, after) texts per
-    sample, needed when the representation has NR sources."""
+    sample, needed when the representation has NR sources and no narrator; missing_ok: a None
+    text is a recorded narrator failure (zero NR features), not an error."""
     rep = encoders.rep
     for i, text in enumerate(instructions):
         if not isinstance(text, str) or not text.strip():
             raise SpomError(f"instruction {i}: empty or whitespace-only instruction")
     before = _image_sources(encoders, befores, cache, progress, "before")
     after = _image_sources(encoders, afters, cache, progress, "after")
+    missing = 0
     if rep.nr:
-        if narratives is None or any(not b or not a for b, a in narratives):
-            raise SpomError("this model uses narratives (NR): give narrative_before/narrative_after for every sample")
-        nb, _ = _text_sources(encoders, [b for b, _ in narratives], rep.nr, cache, progress)
-        na, _ = _text_sources(encoders, [a for _, a in narratives], rep.nr, cache, progress)
-        before.update({f"nr:{k}": v for k, v in nb.items()})
-        after.update({f"nr:{k}": v for k, v in na.items()})
+        tb, ta = _narratives(encoders, instructions, befores, afters, narratives, cache, progress, missing_ok)
+        missing = sum(t is None for t in tb + ta)
+        before.update(_nr_sources(encoders, tb, cache, progress))
+        after.update(_nr_sources(encoders, ta, cache, progress))
     distinct = list(dict.fromkeys(instructions))
     index = {t: i for i, t in enumerate(distinct)}
     texts, mask = _text_sources(encoders, distinct, rep.language, cache, progress)
     y = None if labels is None else torch.tensor([int(bool(v)) for v in labels], dtype=torch.long)
     return FeatureTable(before, after, texts, mask, distinct,
-                        torch.tensor([index[t] for t in instructions], dtype=torch.long), y)
+                        torch.tensor([index[t] for t in instructions], dtype=torch.long), y, missing)
 
 
 def episode_features(encoders: Encoders, episodes, cache=None, progress=True) -> FeatureTable:
+    """With NR and no narrator, every episode must carry both narrative fields; a null one is a
+    narrator failure recorded by `spom narrate` (narrative missing). A configured narrator
+    narrates every image itself (cached), so train and predict see the same narrator's text."""
     narratives = None
-    if encoders.rep.nr:
-        narratives = [(e.extra.get("narrative_before"), e.extra.get("narrative_after")) for e in episodes]
+    if encoders.rep.nr and not encoders.rep.narrator:
+        for e in episodes:
+            if "narrative_before" not in e.extra or "narrative_after" not in e.extra:
+                raise SpomError(f"{e.id}: no narrative_before / narrative_after, which this model's NR "
+                                "needs (run `spom narrate`, or configure a narrator)")
+        narratives = [(e.extra["narrative_before"], e.extra["narrative_after"]) for e in episodes]
     labels = [e.label for e in episodes]
     return build_features(encoders, [e.instruction for e in episodes], [e.before for e in episodes],
                           [e.after for e in episodes], None if None in labels else labels,
-                          narratives, cache, progress)
+                          narratives, cache, progress, missing_ok=True)

@@ -1,0 +1,149 @@
+"""Narratives on disk: one JSON file per (narrator id, image content hash, filled-in prompt).
+
+An entry holds the description, or the reason the narrator failed for that image (a failure
+entry): a later run neither re-asks a narrated image nor, unless told to retry failures, a failed
+one. Writes are atomic and happen as each answer arrives, so an interrupted run resumes where it
+stopped. An image whose narration failed has "narrative missing" (the paper's Narrative
+Deficiency case); `features/table.py` gives it zero NR features instead of aborting.
+
+The cache lives in the feature cache folder, under `narratives/`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from spom.atomic import atomic_write_json
+from spom.encoders.http import ApiError
+from spom.encoders.narrators import PAPER_PROMPT, NarrationError, Narrator, narrative_prompt
+from spom.features.cache import image_key
+
+
+def narrative_cache_dir(feature_cache_root) -> Path:
+    return Path(feature_cache_root) / "narratives"
+
+
+class NarrativeCache:
+    def __init__(self, root):
+        self.root = Path(root)
+
+    @staticmethod
+    def key(narrator_id: str, img_key: str, prompt: str) -> str:
+        h = hashlib.sha256()
+        for part in (narrator_id, img_key, prompt):
+            h.update(part.encode())
+            h.update(b"\0")
+        return h.hexdigest()
+
+    def _path(self, narrator_id: str, key: str) -> Path:
+        nid = hashlib.sha256(narrator_id.encode()).hexdigest()[:16]
+        return self.root / nid / key[:2] / f"{key}.json"
+
+    def get(self, narrator_id: str, key: str) -> dict | None:
+        """{"text": ...} or {"error": ...}, or None when absent (or unreadable: then removed)."""
+        path = self._path(narrator_id, key)
+        if not path.exists():
+            return None
+        try:
+            entry = json.loads(path.read_text())
+            ok = entry.get("narrator") == narrator_id and (
+                (isinstance(entry.get("text"), str) and entry["text"].strip()) or isinstance(entry.get("error"), str))
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+            ok = False
+        if not ok:
+            path.unlink(missing_ok=True)
+            return None
+        return entry
+
+    def put(self, narrator_id: str, key: str, entry: dict) -> None:
+        atomic_write_json(self._path(narrator_id, key), {"narrator": narrator_id, **entry})
+
+
+@dataclass
+class Narration:
+    """Per item: its text (None: narrative missing) and the failure reason; counts over distinct
+    (image, prompt) requests."""
+    texts: list[str | None]
+    errors: list[str | None]
+    counts: dict[str, int] = field(default_factory=lambda: {"narrated": 0, "cached": 0, "failed": 0})
+
+    def summary(self) -> str:
+        c = self.counts
+        return f"narrated {c['narrated']}, cached {c['cached']}, failed {c['failed']}"
+
+
+def narrate_images(narrator: Narrator, images: list, instructions: list[str], cache: NarrativeCache | None,
+                   retry_failed: bool = False, workers: int = 4, progress: bool = True,
+                   template: str = PAPER_PROMPT) -> Narration:
+    """Describe each image with the prompt for its instruction. One image's failure is recorded
+    (in the cache too) and leaves its text None; a fatal API error (bad key, unknown model,
+    server unreachable) stops the run, keeping every answer already cached."""
+    prompts = [narrative_prompt(t, template) for t in instructions]
+    keys = [NarrativeCache.key(narrator.id, image_key(img), p) for img, p in zip(images, prompts)]
+    result: dict[str, dict] = {}
+    todo: dict[str, tuple] = {}
+    out = Narration([], [])
+    for key, img, prompt in zip(keys, images, prompts):
+        if key in result or key in todo:
+            continue
+        hit = cache.get(narrator.id, key) if cache is not None else None
+        if hit is not None and not ("error" in hit and retry_failed):
+            result[key] = hit
+            out.counts["failed" if "error" in hit else "cached"] += 1
+        else:
+            todo[key] = (img, prompt)
+
+    def ask(key: str) -> tuple[str, dict]:
+        img, prompt = todo[key]
+        try:
+            return key, {"text": narrator.describe(img, prompt)}
+        except ApiError as e:
+            if e.fatal:
+                raise
+            return key, {"error": str(e)}
+        except NarrationError as e:
+            return key, {"error": str(e)}
+        except RuntimeError as e:  # a local model's failure on this image (e.g. out of memory)
+            return key, {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+
+    def record(key: str, entry: dict) -> None:
+        if cache is not None:
+            cache.put(narrator.id, key, entry)
+        result[key] = entry
+        out.counts["failed" if "error" in entry else "narrated"] += 1
+        bar.update(1)
+        bar.set_postfix(failed=out.counts["failed"])
+
+    bar = tqdm(total=len(todo), desc=f"narrate {narrator.id}", unit="image",
+               disable=not progress or not todo, leave=False)
+    try:
+        if narrator.concurrent and workers > 1 and len(todo) > 1:
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                futures = [pool.submit(ask, k) for k in todo]
+                try:
+                    for f in as_completed(futures):
+                        record(*f.result())
+                except BaseException:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    for f in futures:  # answers that arrived meanwhile are paid for: keep them
+                        if f.done() and not f.cancelled() and f.exception() is None:
+                            key, entry = f.result()
+                            if key not in result:
+                                record(key, entry)
+                    raise
+        else:
+            for k in todo:
+                record(*ask(k))
+    finally:
+        bar.close()
+    for key in keys:
+        entry = result[key]
+        out.texts.append(entry.get("text"))
+        out.errors.append(entry.get("error"))
+    return out
