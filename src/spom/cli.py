@@ -94,6 +94,28 @@ def _cmd_predict(a) -> None:
         print(f"{p:.4f}")
 
 
+def _cmd_narrate(a) -> None:
+    from spom.encoders.narrators import create_narrator
+    from spom.features.narratives import narrate_dataset
+    from spom.paths import default_cache_dir
+
+    if a.workers < 1:
+        raise SpomError(f"--workers: must be at least 1 (got {a.workers})")
+    narrator = create_narrator(a.narrator, base_url=a.base_url, api_key_env=a.api_key_env)
+    ds = _read(a)
+    for s in a.split or []:
+        ds.split(s)  # an unknown split is an error before any call
+    done, info = narrate_dataset(ds, narrator, a.cache or default_cache_dir(), a.split,
+                                 retry_failed=a.retry_failed, workers=a.workers)
+    reasons = sorted({r for r in done.errors if r})
+    for r in reasons[:5]:
+        print(f"narration failed: {r}", file=sys.stderr)
+    if len(reasons) > 5:
+        print(f"... and {len(reasons) - 5} more failure reasons", file=sys.stderr)
+    print(f"{done.summary()} (distinct image+prompt pairs; failed ones have narrative missing)")
+    print(f"wrote narratives ({narrator.id}) into {info}")
+
+
 def _cmd_demo(a) -> None:
     from spom.demo import run_demo
 
@@ -147,6 +169,19 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--narrative-after", default=None)
     pr.add_argument("--json", action="store_true")
     pr.set_defaults(func=_cmd_predict)
+
+    na = sub.add_parser("narrate", help="describe every before/after image (NR text) into the cache and info file")
+    dataset_args(na)
+    na.add_argument("--narrator", required=True,
+                    help="hf:<model id or folder> | openai:<model> | gemini:<model>")
+    na.add_argument("--base-url", default=None, help="API server (default: $OPENAI_BASE_URL / "
+                    "$GEMINI_BASE_URL, else the official one), e.g. http://localhost:11434/v1 for Ollama")
+    na.add_argument("--api-key-env", default=None,
+                    help="environment variable holding the key (default OPENAI_API_KEY; GEMINI_API_KEY or GOOGLE_API_KEY)")
+    na.add_argument("--split", nargs="+", default=None, help="splits to narrate (default: all)")
+    na.add_argument("--workers", type=int, default=4, help="parallel API calls (a local model uses one)")
+    na.add_argument("--retry-failed", action="store_true", help="ask again for images whose narration failed before")
+    na.set_defaults(func=_cmd_narrate)
 
     de = sub.add_parser("demo", help="the main job: build SP-MW, train, evaluate, predict")
     de.add_argument("--out", default="runs/demo")

@@ -130,6 +130,25 @@ def read_dataset(root, strict: bool = False) -> Dataset:
     return Dataset(root, layout, splits, problems)
 
 
+DROP = object()  # an update_info value that removes the field
+
+
+def update_info(ds: Dataset, fields: dict[str, dict]) -> Path:
+    """Merge fields into episodes' info entries ({episode name: {field: value}}; the value DROP
+    removes a field) and rewrite the info file atomically; every other entry and field is kept."""
+    path = ds.root / ("info.json" if ds.layout == "sp-rt-1" else "hsr_info.json")
+    info = _read_info(path)
+    for name, updates in fields.items():
+        entry = info[name]
+        for k, v in updates.items():
+            if v is DROP:
+                entry.pop(k, None)
+            else:
+                entry[k] = v
+    atomic_write_json(path, info)
+    return path
+
+
 def problems_summary(ds: Dataset) -> str:
     """'skipped 3 malformed episodes: 2 not exactly two images, 1 ...' or ''."""
     if not ds.problems:

@@ -84,8 +84,9 @@ def post_json(url: str, body: dict, headers: dict[str, str], policy: RetryPolicy
             except (ValueError, UnicodeDecodeError):
                 raise ApiError(f"{what}: {url} replied with invalid JSON ({raw[:80]!r})") from None
         except urllib.error.HTTPError as e:
-            last = f"HTTP {e.code}: {_detail(e.read())}"
-            if e.code in _FATAL_STATUS:
+            body = e.read()
+            last = f"HTTP {e.code}: {_detail(body)}"
+            if e.code in _FATAL_STATUS or b"API_KEY_INVALID" in body:  # Gemini: a bad key is a 400
                 raise ApiError(f"{what}: {url} {last}", fatal=True) from None
             if e.code not in _RETRY_STATUS:
                 raise ApiError(f"{what}: {url} {last}") from None

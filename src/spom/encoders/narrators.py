@@ -251,15 +251,16 @@ NARRATOR_FAMILIES = ("hf", "openai", "gemini")
 
 
 def create_narrator(spec: str, base_url: str | None = None, api_key_env: str | None = None,
-                    policy: RetryPolicy | None = None) -> Narrator:
-    """spec: "hf:<model id or folder>", "openai:<model>" or "gemini:<model>"."""
+                    policy: RetryPolicy | None = None, decoding: Decoding | None = None) -> Narrator:
+    """spec: "hf:<model id or folder>", "openai:<model>" or "gemini:<model>". decoding: a local
+    model's settings (default: the paper's)."""
     family, sep, name = spec.partition(":")
     if not sep or family not in NARRATOR_FAMILIES or not name:
         raise SpomError(f"narrator {spec!r}: expected hf:<model id or folder>, openai:<model> or gemini:<model>")
     if family == "hf":
         if base_url:
             raise SpomError(f"narrator {spec!r}: --base-url is for API narrators (openai:, gemini:)")
-        return HFNarrator(name)
+        return HFNarrator(name, decoding)
     cls = OpenAIChatNarrator if family == "openai" else GeminiNarrator
     return cls(name, base_url=base_url, api_key_env=api_key_env, policy=policy)
 

@@ -147,3 +147,27 @@ def narrate_images(narrator: Narrator, images: list, instructions: list[str], ca
         out.texts.append(entry.get("text"))
         out.errors.append(entry.get("error"))
     return out
+
+
+def narrate_dataset(ds, narrator: Narrator, cache_root, splits=None, retry_failed: bool = False,
+                    workers: int = 4, progress: bool = True) -> tuple[Narration, Path]:
+    """Narrate every before/after image of the episodes in `splits` (default: all) into the cache,
+    then write `narrative_before` / `narrative_after` (null when the narrator failed, with the
+    reason in `narrative_before_error` / `narrative_after_error`) and `narrator` into their info
+    entries. Returns the narration and the info file written."""
+    from spom.data.layout import DROP, update_info
+
+    episodes = [e for s in (splits or list(ds.splits)) for e in ds.split(s)]
+    images = [e.before for e in episodes] + [e.after for e in episodes]
+    instructions = [e.instruction for e in episodes] * 2
+    done = narrate_images(narrator, images, instructions, NarrativeCache(narrative_cache_dir(cache_root)),
+                          retry_failed=retry_failed, workers=workers, progress=progress)
+    n = len(episodes)
+    fields = {}
+    for i, e in enumerate(episodes):
+        f = {"narrator": narrator.id}
+        for side, j in (("before", i), ("after", n + i)):
+            f[f"narrative_{side}"] = done.texts[j]
+            f[f"narrative_{side}_error"] = done.errors[j] if done.errors[j] else DROP
+        fields[e.id] = f
+    return done, update_info(ds, fields)
