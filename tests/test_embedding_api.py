@@ -189,6 +189,32 @@ def test_a_configured_narrator_narrates_at_train_and_predict_time(tmp_path, api)
     assert 0.0 <= p <= 1.0
     paths = [r.path for r in api.requests[n:]]
     assert paths[:2] == ["/v1/chat/completions"] * 2 and set(paths[2:]) == {"/v1/embeddings"}
-    # The narrator fails for this image: the prediction still comes, with narrative missing.
+    # The narrator fails for both images: the prediction still comes, with narrative missing
+    # (a fresh predictor: the NR size comes from the checkpoint, as nothing was embedded).
     api.script.append(Rule("malformed", times=-1, when=lambda r: r.path.endswith("/chat/completions")))
-    assert 0.0 <= pred.predict(ep.instruction, ep.after, ep.before) <= 1.0
+    n = len(api.requests)
+    assert 0.0 <= spom.load(tmp_path / "run").predict(ep.instruction, ep.after, ep.before) <= 1.0
+    assert [r.path for r in api.requests[n:]] == ["/v1/chat/completions"] * 2
+
+
+def test_narrative_missing_is_zero_nr_features_and_counted(api):
+    from spom.data.episode import Episode
+    from spom.encoders.representation import RepresentationConfig
+    from spom.features.table import Encoders, build_features, episode_features
+
+    src = f"openai-embed:{MODEL}:pooled"
+    enc = Encoders(RepresentationConfig(sr=["efficientnet-lite0:pooled"], nr=[src], language=[src]))
+    imgs = [np.full((16, 16, 3), v, np.uint8) for v in (10, 200)]
+    t = build_features(enc, ["open the drawer"] * 2, imgs, imgs[::-1], [True, False],
+                       [("in the image, a drawer.", None), (None, "in the image, an open drawer.")],
+                       progress=False, missing_ok=True)
+    assert t.narratives_missing == 2
+    nr_b, nr_a = t.before[f"nr:{src}"], t.after[f"nr:{src}"]
+    assert nr_b.shape == (2, 1, EMBED_DIM) and nr_b[0].any()
+    assert not nr_b[1].any() and not nr_a[0].any()  # missing: zero vectors
+    assert np.allclose(nr_b[0, 0].numpy(), embedding("in the image, a drawer."), atol=1e-3)
+    with pytest.raises(SpomError, match="give narrative_before/narrative_after"):
+        build_features(enc, ["x"], imgs[:1], imgs[:1], None, [(None, "y")], progress=False)
+    eps = [Episode("episode7", "open it", imgs[0], imgs[1], True, extra={"narrative_before": "a"})]
+    with pytest.raises(SpomError, match="episode7: no narrative_before / narrative_after.*spom narrate"):
+        episode_features(enc, eps, progress=False)

@@ -20,6 +20,7 @@ class Predictor:
         self.threshold = float(config.get("threshold", 0.5))
         self.temperature = float(config.get("temperature", 1.0))
         self.encoders = Encoders(preset.representation)
+        self.encoders.shapes = {s: tuple(v) for s, v in config.get("image_shapes", {}).items()}
 
     @classmethod
     def load(cls, path, device: str = "cpu") -> "Predictor":

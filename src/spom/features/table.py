@@ -42,6 +42,9 @@ class Encoders:
         self.rep = rep
         self._made: dict[str, Backbone] = {}
         self._narrator = None
+        # Feature shapes a checkpoint recorded (source → (tokens, dim)): the size of an NR source
+        # when no narrative of a batch could be embedded.
+        self.shapes: dict[str, tuple[int, int]] = {}
 
     def get(self, name: str) -> Backbone:
         if name not in self._made:
@@ -133,7 +136,10 @@ def _nr_sources(encoders: Encoders, texts: list, cache, progress) -> dict[str, t
     full = {}
     for src in encoders.rep.nr:
         name, output = split_source(src)
-        shape = tuple(out[src].shape[1:]) if src in out else encoders.get(name).outputs[output]
+        if src in out:
+            shape = tuple(out[src].shape[1:])
+        else:
+            shape = tuple(encoders.shapes.get(f"nr:{src}") or encoders.get(name).outputs[output])
         if not all(shape):
             raise SpomError(f"NR source {src}: no narrative to embed and its size is unknown")
         full[f"nr:{src}"] = torch.zeros(len(texts), *shape)
