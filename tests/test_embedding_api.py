@@ -119,6 +119,7 @@ def _api_preset(narrator=None):
 
 
 def test_narrate_then_train_then_eval_with_nothing_left_to_ask(tmp_path, capsys, monkeypatch):
+    import spom
     from conftest import write_synthetic
     from spom.model import config
 
@@ -161,6 +162,28 @@ def test_narrate_then_train_then_eval_with_nothing_left_to_ask(tmp_path, capsys,
         embeds = [r for r in api.requests if r.path == "/v1/embeddings"]
         assert embeds and sum(len(r.body["input"]) for r in embeds) == 35  # the missing one is not embedded
         assert len(api.requests) == 36 + len(embeds)  # training asked the narrator nothing
+
+        # The same narrator configured in the representation: it finds every narrative in the
+        # cache `spom narrate` filled, and at predict time narrates the images it is given.
+        monkeypatch.setitem(config.PRESETS, "api-narrator", lambda: _api_preset(narrator="openai:fake-vlm"))
+        n = len(api.requests)
+        code = main(["train", "--data", str(data), "--out", str(tmp_path / "run-n"), "--preset", "api-narrator",
+                     "--cache", str(cache)])
+        out, err = capsys.readouterr()
+        assert code == 0, err
+        assert '"narrator": "openai:fake-vlm"' in out and "narratives: 1 of 44 images have none" in out
+        assert len(api.requests) == n  # nothing asked: narratives and their embeddings are cached
+        pred = spom.load(tmp_path / "run-n")
+        valid = read_dataset(data).split("valid")[1]  # a success: two different images
+        assert 0.0 <= pred.predict(valid.instruction, valid.before, valid.after) <= 1.0
+        paths = [r.path for r in api.requests[n:]]  # no cache at predict time: asked anew
+        assert paths[:2] == ["/v1/chat/completions"] * 2 and set(paths[2:]) == {"/v1/embeddings"}
+        # The narrator fails for both images: the prediction still comes, with narrative missing
+        # (a fresh predictor: the NR size comes from the checkpoint, as nothing was embedded).
+        api.script.append(Rule("malformed", times=-1, when=lambda r: r.path.endswith("/chat/completions")))
+        n = len(api.requests)
+        assert 0.0 <= spom.load(tmp_path / "run-n").predict(valid.instruction, valid.after, valid.before) <= 1.0
+        assert [r.path for r in api.requests[n:]] == ["/v1/chat/completions"] * 2
     # Server gone, key gone: every feature is cached, so evaluating still works.
     monkeypatch.delenv("OPENAI_API_KEY")
     monkeypatch.setenv("OPENAI_BASE_URL", api.url)
@@ -169,32 +192,6 @@ def test_narrate_then_train_then_eval_with_nothing_left_to_ask(tmp_path, capsys,
     assert code == 0, capsys.readouterr().err
     report = json.loads((tmp_path / "eval.json").read_text())
     assert report["n"] == 4 and report["representations"]["NR"] == [f"openai-embed:{MODEL}:pooled"]
-
-
-def test_a_configured_narrator_narrates_at_train_and_predict_time(tmp_path, api):
-    import spom
-    from conftest import write_synthetic
-    from spom.experiment import train_run
-
-    data = write_synthetic(tmp_path / "data", counts=(("train", 4), ("valid", 4)))
-    preset = _api_preset(narrator="openai:fake-vlm")
-    summary = train_run(read_dataset(data), tmp_path / "run", preset, cache_dir=tmp_path / "cache",
-                        progress=False, log=lambda *_: None)
-    assert summary["representations"]["narrator"] == "openai:fake-vlm"
-    assert sum(r.path.endswith("/chat/completions") for r in api.requests) == 12  # 16 images; 4 failures keep the before image
-    pred = spom.load(tmp_path / "run")
-    ep = read_dataset(data).split("valid")[1]  # a success: two different images
-    n = len(api.requests)
-    p = pred.predict(ep.instruction, ep.before, ep.after)  # no narratives given: the narrator writes them
-    assert 0.0 <= p <= 1.0
-    paths = [r.path for r in api.requests[n:]]
-    assert paths[:2] == ["/v1/chat/completions"] * 2 and set(paths[2:]) == {"/v1/embeddings"}
-    # The narrator fails for both images: the prediction still comes, with narrative missing
-    # (a fresh predictor: the NR size comes from the checkpoint, as nothing was embedded).
-    api.script.append(Rule("malformed", times=-1, when=lambda r: r.path.endswith("/chat/completions")))
-    n = len(api.requests)
-    assert 0.0 <= spom.load(tmp_path / "run").predict(ep.instruction, ep.after, ep.before) <= 1.0
-    assert [r.path for r in api.requests[n:]] == ["/v1/chat/completions"] * 2
 
 
 def test_narrative_missing_is_zero_nr_features_and_counted(api):

@@ -251,3 +251,14 @@ def test_local_model_errors_are_one_line(tmp_path, images):
         create_narrator(f"hf:{tmp_path / 'nowhere'}").describe(images[0], "x")
     with pytest.raises(SpomError, match="model type 'bert' is not a supported vision-language family"):
         create_narrator(f"hf:{get_model_path()}").describe(images[0], "x")
+
+
+def test_retry_after_forms():
+    import email.utils
+
+    from spom.encoders.http import _retry_after
+
+    soon = email.utils.formatdate(time.time() + 30, usegmt=True)
+    assert _retry_after({"Retry-After": "2.5"}) == 2.5
+    assert 25 < _retry_after({"Retry-After": soon}) <= 30
+    assert _retry_after({"Retry-After": "soon"}) is None and _retry_after({}) is None

@@ -127,9 +127,12 @@ class OpenAIChatNarrator(Narrator):
         reply = post_json(f"{self.base}/chat/completions", body, headers, self.policy,
                           what=f"narrator {self.id}")
         try:
-            content = reply["choices"][0]["message"]["content"]
-        except (KeyError, IndexError, TypeError):
-            raise NarrationError("malformed reply: no choices[0].message.content") from None
+            message = reply["choices"][0]["message"]
+            content = message.get("content")
+        except (KeyError, IndexError, TypeError, AttributeError):
+            raise NarrationError("malformed reply: no choices[0].message") from None
+        if not content and message.get("refusal"):
+            raise NarrationError(f"the model refused: {message['refusal']}")
         return _reply_text(content, "choices[0].message.content")
 
 
@@ -140,7 +143,8 @@ class GeminiNarrator(Narrator):
     def __init__(self, model: str, base_url: str | None = None, api_key_env: str | None = None,
                  max_tokens: int = 256, policy: RetryPolicy | None = None):
         self.model = model
-        self.base = (base_url or os.environ.get("GEMINI_BASE_URL") or self.DEFAULT_BASE).rstrip("/")
+        base = (base_url or os.environ.get("GEMINI_BASE_URL") or self.DEFAULT_BASE).rstrip("/")
+        self.base = base.removesuffix("/v1beta")  # the API version is part of the path below
         self.key_env = (api_key_env,) if api_key_env else ("GEMINI_API_KEY", "GOOGLE_API_KEY")
         self.max_tokens = max_tokens
         self.policy = policy or RetryPolicy()
