@@ -3,6 +3,8 @@
 Images: per source, before and after tensors N×T×D (grid sources pooled k×k). Instructions are
 stored once per distinct text (U×L×D per language source, with a token mask), and each sample
 points at its instruction by index, so an instruction can be swapped without re-encoding.
+NR sources embed each image's narrative; an image without one (its narrator failed: "narrative
+missing") gets zero NR vectors, and the table counts them.
 """
 
 from __future__ import annotations
