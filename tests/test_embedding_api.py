@@ -22,6 +22,14 @@ from spom.features.extract import encode_cached
 MODEL = "fake-embed"  # a model whose size is learned from the reply
 
 
+@pytest.fixture(autouse=True)
+def no_api_settings(monkeypatch):
+    """The tests set what they use: a developer's own keys and servers must not leak in."""
+    for name in ("OPENAI_API_KEY", "OPENAI_BASE_URL", "OPENAI_EMBED_API_KEY", "OPENAI_EMBED_BASE_URL",
+                 "GEMINI_API_KEY", "GOOGLE_API_KEY", "GEMINI_BASE_URL"):
+        monkeypatch.delenv(name, raising=False)
+
+
 @pytest.fixture
 def api(monkeypatch):
     with FakeAPI() as server:
@@ -54,6 +62,9 @@ def test_id_names_the_model_not_the_server(api, monkeypatch):
     b = create_backbone("openai-embed:text-embedding-3-large")
     assert a.id == b.id == "openai-embed:text-embedding-3-large"
     assert a.outputs == {"pooled": (1, 3072)}
+    monkeypatch.setenv("OPENAI_EMBED_BASE_URL", api.url)  # embeddings elsewhere than the narrator
+    create_backbone(f"openai-embed:{MODEL}").encode(["x"])
+    assert api.paths() == ["/v1/embeddings"]
 
 
 def test_bad_replies_are_one_line_errors(api):

@@ -19,6 +19,14 @@ from spom.features.narratives import NarrativeCache, narrate_images
 FAST = RetryPolicy(attempts=4, backoff_s=0.01, max_wait_s=2.0, timeout_s=5.0)
 
 
+@pytest.fixture(autouse=True)
+def no_api_settings(monkeypatch):
+    """The tests set what they use: a developer's own keys and servers must not leak in."""
+    for name in ("OPENAI_API_KEY", "OPENAI_BASE_URL", "OPENAI_EMBED_API_KEY", "OPENAI_EMBED_BASE_URL",
+                 "GEMINI_API_KEY", "GOOGLE_API_KEY", "GEMINI_BASE_URL"):
+        monkeypatch.delenv(name, raising=False)
+
+
 @pytest.fixture
 def api():
     with FakeAPI() as server:
@@ -262,3 +270,25 @@ def test_retry_after_forms():
     assert _retry_after({"Retry-After": "2.5"}) == 2.5
     assert 25 < _retry_after({"Retry-After": soon}) <= 30
     assert _retry_after({"Retry-After": "soon"}) is None and _retry_after({}) is None
+
+
+def test_narrate_cli_errors_are_one_line_and_leave_the_info_file_alone(api, tmp_path, capsys, monkeypatch):
+    from conftest import write_synthetic
+    from spom.cli import main
+
+    data = write_synthetic(tmp_path / "data", counts=(("train", 3), ("valid", 3)))
+    info = (data / "info.json").read_bytes()
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
+    base = ["narrate", "--data", str(data), "--cache", str(tmp_path / "c")]
+    api.script.append(Rule("401", times=-1))
+    cases = [(["--narrator", "openai:gpt-4o"], "no API key; set OPENAI_API_KEY"),
+             (["--narrator", "openai:m", "--base-url", api.url], "HTTP 401: Incorrect API key provided"),
+             (["--narrator", "blip"], "expected hf:<model id or folder>"),
+             (["--narrator", "openai:m", "--split", "test"], "no 'test' split"),
+             (["--narrator", "openai:m", "--workers", "0"], "--workers: must be at least 1")]
+    for args, needle in cases:
+        code = main(base + args)
+        err = capsys.readouterr().err.strip().splitlines()  # a progress bar may have been drawn
+        assert code == 2 and [ln for ln in err if "spom:" in ln] == err[-1:] and needle in err[-1], err
+    assert (data / "info.json").read_bytes() == info

@@ -2,8 +2,9 @@
 
 POST {base}/embeddings (OpenAI-compatible: OpenAI, vLLM, Ollama, LM Studio, ...) with a batch of
 texts; output `pooled` (1 × dim), the vectors as the API returns them. Base from
-$OPENAI_BASE_URL, else https://api.openai.com/v1; key from $OPENAI_EMBED_API_KEY or
-$OPENAI_API_KEY, needed by api.openai.com only.
+$OPENAI_EMBED_BASE_URL, else $OPENAI_BASE_URL, else https://api.openai.com/v1 (so narrating on a
+local server and embedding on another works); key from $OPENAI_EMBED_API_KEY or $OPENAI_API_KEY,
+needed by api.openai.com only.
 
 The backbone id names the model alone, not the server: the same model gives the same vectors
 wherever it is served, so features cached once are reused. Creating the backbone reads no key and
@@ -39,7 +40,8 @@ class OpenAIEmbeddings(Backbone):
     @property
     def base(self) -> str:
         # Read at call time, so a run configured after import (or in a test) points where it should.
-        return api_base(self._base_url or os.environ.get("OPENAI_BASE_URL") or DEFAULT_BASE)
+        env = os.environ.get("OPENAI_EMBED_BASE_URL") or os.environ.get("OPENAI_BASE_URL")
+        return api_base(self._base_url or env or DEFAULT_BASE)
 
     @torch.no_grad()
     def encode(self, batch: list[str]) -> dict[str, torch.Tensor]:

@@ -74,6 +74,9 @@ class Narrator:
         """One description. Raises NarrationError / ApiError (fatal or not) on failure."""
         raise NotImplementedError
 
+    def check(self) -> None:
+        """Called once before a batch of uncached calls: a missing key is one error, up front."""
+
 
 def _image_payload(image) -> tuple[str, bytes]:
     """(mime type, bytes): JPEG / PNG files as they are, anything else re-encoded as PNG."""
@@ -114,6 +117,13 @@ class OpenAIChatNarrator(Narrator):
         # Greedy (temperature 0) for repeatable narratives; beams are not offered by these APIs.
         self.id = f"openai:{model}@t0-new{max_tokens}"
 
+    def _key(self) -> str | None:
+        # Local servers (vLLM, Ollama, LM Studio) take no key; api.openai.com does.
+        return api_key(self.key_env, self.base == self.DEFAULT_BASE, f"narrator {self.id}")
+
+    def check(self) -> None:
+        self._key()
+
     def describe(self, image, prompt: str) -> str:
         mime, data = _image_payload(image)
         url = f"data:{mime};base64,{base64.b64encode(data).decode()}"
@@ -121,8 +131,7 @@ class OpenAIChatNarrator(Narrator):
                 "messages": [{"role": "user", "content": [
                     {"type": "text", "text": prompt},
                     {"type": "image_url", "image_url": {"url": url}}]}]}
-        required = self.base == self.DEFAULT_BASE  # local servers (vLLM, Ollama) take no key
-        key = api_key(self.key_env, required, f"narrator {self.id}")
+        key = self._key()
         headers = {"Authorization": f"Bearer {key}"} if key else {}
         reply = post_json(f"{self.base}/chat/completions", body, headers, self.policy,
                           what=f"narrator {self.id}")
@@ -150,13 +159,19 @@ class GeminiNarrator(Narrator):
         self.policy = policy or RetryPolicy()
         self.id = f"gemini:{model}@t0-new{max_tokens}"
 
+    def _key(self) -> str | None:
+        return api_key(self.key_env, self.base == self.DEFAULT_BASE, f"narrator {self.id}")
+
+    def check(self) -> None:
+        self._key()
+
     def describe(self, image, prompt: str) -> str:
         mime, data = _image_payload(image)
         body = {"contents": [{"role": "user", "parts": [
                     {"text": prompt},
                     {"inline_data": {"mime_type": mime, "data": base64.b64encode(data).decode()}}]}],
                 "generationConfig": {"temperature": 0, "maxOutputTokens": self.max_tokens}}
-        key = api_key(self.key_env, self.base == self.DEFAULT_BASE, f"narrator {self.id}")
+        key = self._key()
         headers = {"x-goog-api-key": key} if key else {}
         reply = post_json(f"{self.base}/v1beta/models/{self.model}:generateContent", body, headers,
                           self.policy, what=f"narrator {self.id}")

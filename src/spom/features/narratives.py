@@ -120,6 +120,8 @@ def narrate_images(narrator: Narrator, images: list, instructions: list[str], ca
         bar.update(1)
         bar.set_postfix(failed=out.counts["failed"])
 
+    if todo:
+        narrator.check()
     bar = tqdm(total=len(todo), desc=f"narrate {narrator.id}", unit="image",
                disable=not progress or not todo, leave=False)
     try:
