@@ -227,9 +227,11 @@ class HFNarrator(Narrator):
                             f"vision-language family ({', '.join(_HF_FAMILIES)})")
         model_cls, proc_cls = (getattr(transformers, n) for n in _HF_FAMILIES[cfg.model_type])
         self.device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
-        dtype = torch.float16 if self.device.startswith("cuda") else torch.float32
+        kwargs = {}
+        if self.device.startswith("cuda"):  # half precision: a 7B model fits a 24 GB card
+            kwargs["dtype" if int(transformers.__version__.split(".")[0]) >= 5 else "torch_dtype"] = torch.float16
         self._processor = proc_cls.from_pretrained(self.name)
-        self._model = model_cls.from_pretrained(self.name, dtype=dtype).to(self.device).eval()
+        self._model = model_cls.from_pretrained(self.name, **kwargs).to(self.device).eval()
         self._llava = cfg.model_type == "llava"
 
     def _text(self, prompt: str) -> str:
