@@ -50,6 +50,25 @@ def test_variants_give_two_logits_and_ignore_padding(variant):
     assert changed == (variant == "contrastive")  # only the λ-Repformer looks at the before image
 
 
+def test_explicit_difference_adds_a_change_signal_to_stage_one():
+    import dataclasses
+
+    with_diff = dataclasses.replace(offline_preset().decoder, explicit_difference=True)
+    torch.manual_seed(0)
+    m = LambdaRepformer(with_diff, IMAGE, TEXT).eval()
+    plain = LambdaRepformer(dataclasses.replace(with_diff, explicit_difference=False), IMAGE, TEXT).eval()
+    state = {k: v for k, v in m.state_dict().items() if not k.startswith("difference.")}
+    plain.load_state_dict(state)  # the same model apart from the difference layer
+    inputs = _inputs()
+    assert not torch.allclose(m(*inputs), plain(*inputs), atol=1e-5)
+    torch.nn.init.zeros_(m.difference.weight)
+    torch.nn.init.zeros_(m.difference.bias)
+    assert torch.allclose(m(*inputs), plain(*inputs), atol=1e-5)  # tgt = λ(after) + Linear(Δ)
+    before, after, texts, mask = inputs
+    torch.nn.init.eye_(m.difference.weight)  # with before == after the difference term vanishes
+    assert torch.allclose(m(after, after, texts, mask), plain(after, after, texts, mask), atol=1e-5)
+
+
 def test_presets_and_config_round_trip():
     with pytest.raises(SpomError, match="unknown preset 'big'.*offline, paper"):
         get_preset("big")

@@ -28,6 +28,10 @@ class DecoderConfig:
     # A learned embedding per source token (type + grid position). The public code has none;
     # without it the pooled grid is an unordered set of patches.
     token_embeddings: bool = False
+    # Stage 1's target is λ(after) + Linear(λ(after) − λ(before)) instead of λ(after) alone: an
+    # explicit per-token change signal (grid tokens are aligned, the camera is fixed). The public
+    # code has none; on 840 training episodes the cross-attention alone does not find it reliably.
+    explicit_difference: bool = False
 
 
 @dataclass
@@ -80,7 +84,7 @@ def offline_preset() -> Preset:
         "offline",
         RepresentationConfig(grid_pool=2),
         DecoderConfig(d_model=128, n_heads=4, enc_layers=1, dec_layers=1, ff=256, dropout=0.1,
-                      token_embeddings=True),
+                      token_embeddings=True, explicit_difference=True),
         TrainConfig(epochs=30, batch_size=32, optimizer="adamw", lr=3e-4, weight_decay=0.01,
                     swap_augment=0.25),
     )

@@ -1,6 +1,7 @@
 """Contrastive λ-Repformer's decoder, as configured in the public code (DESIGN.md §1).
 
     h_diff  = Transformer_1(src = λ(before), tgt = λ(after))   # cross-attention after → before
+              (offline preset: tgt = λ(after) + Linear(λ(after) − λ(before)), explicit_difference)
     h_align = Transformer_2(src = language,  tgt = h_diff)     # cross-attention diff → language
     p       = softmax(head(attention_pool(h_align)))
 
@@ -70,6 +71,7 @@ class LambdaRepformer(nn.Module):
         self.image = Projection(image_shapes, d, cfg.token_embeddings) if cfg.variant != "instruction_only" else None
         self.text = Projection(text_shapes, d, cfg.token_embeddings)
         self.contrast = _transformer(cfg) if cfg.variant == "contrastive" else None
+        self.difference = nn.Linear(d, d) if self.contrast is not None and cfg.explicit_difference else None
         self.align = _transformer(cfg)
         self.pool = AttentionPool(d)
         self.head = nn.Sequential(nn.Linear(d, cfg.head_hidden), nn.BatchNorm1d(cfg.head_hidden),
@@ -79,7 +81,10 @@ class LambdaRepformer(nn.Module):
         """Returns logits B×2 (index 1 = success). text_mask: B×L, True for real tokens."""
         lang, pad = self.text(texts), ~text_mask
         if self.cfg.variant == "contrastive":
-            h = self.contrast(src=self.image(before), tgt=self.image(after))
+            hb, ha = self.image(before), self.image(after)
+            if self.difference is not None:
+                ha = ha + self.difference(ha - hb)
+            h = self.contrast(src=hb, tgt=ha)
             h_pad = None
         elif self.cfg.variant == "after_only":
             h, h_pad = self.image(after), None
