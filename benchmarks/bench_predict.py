@@ -90,14 +90,14 @@ def decoder_alone(quick: bool) -> tuple[list, dict]:
 
     from spom.data.images import load_rgb
     from spom.features.table import Encoders, build_features
-    from spom.model.config import offline_preset, paper_preset
+    from spom.model.config import offline_preset, paper_offline_preset
     from spom.model.repformer import LambdaRepformer
     from spom.train import shapes
 
     big = 2 if quick else 32
     img = np.zeros((224, 224, 3), np.uint8)
     rows, data = [], {}
-    for preset in (offline_preset(), paper_preset()):
+    for preset in (offline_preset(), paper_offline_preset()):  # paper decoder, offline backbones
         rep = preset.representation.without_nr()
         # The real shapes, from the real feature path on one sample.
         image_shapes, text_shapes = shapes(build_features(Encoders(rep), ["open the drawer"],
@@ -114,7 +114,7 @@ def decoder_alone(quick: bool) -> tuple[list, dict]:
 
         lat = {}
         with torch.inference_mode():
-            big_reps = 1 if quick else (3 if preset.name == "paper" else 10)
+            big_reps = 1 if quick else (3 if preset.name == "paper-offline" else 10)
             for b, reps in ((1, 5 if quick else 30), (big, big_reps)):
                 x = inputs(b)
                 model(*x)  # warm-up

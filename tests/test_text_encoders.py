@@ -24,7 +24,7 @@ def make_tiny_bert(folder):
 
 def test_local_folder_loads_through_from_pretrained(tmp_path):
     bb = create_backbone(f"hf-text:{make_tiny_bert(tmp_path / 'tiny-bert')}")
-    assert bb.kind == "text" and bb.outputs == {"tokens": (16, 32), "pooled": (1, 32)}
+    assert bb.kind == "text" and bb.outputs == {"tokens": (16, 32), "pooled": (1, 32), "pooler": (1, 32)}
     out = bb.encode(["open the drawer", "close the door now"])
     assert out["tokens"].shape == (2, 16, 32) and out["pooled"].shape == (2, 1, 32)
     assert out["tokens_mask"].sum(1).tolist() == [5, 6]  # [CLS] words [SEP], "now" → [UNK]

@@ -31,10 +31,12 @@ def _read(a):
 def _cmd_train(a) -> None:
     from spom.experiment import train_run
     from spom.metrics import format_mean_std
-    from spom.model.config import get_preset
+    from spom.model.config import ablate, get_preset
     from spom.paths import default_cache_dir
 
     preset = get_preset(a.preset)
+    if a.slots is not None or a.sr is not None:
+        preset = ablate(preset, _csv(a.slots), _csv(a.sr))
     if a.epochs is not None:
         if a.epochs < 1:
             raise SpomError(f"--epochs: must be at least 1 (got {a.epochs})")
@@ -48,6 +50,10 @@ def _cmd_train(a) -> None:
     print(line)
     print(f"representations used: {json.dumps(summary['representations'])}")
     print(f"checkpoint: {Path(a.out) / 'checkpoint'} (seed {m['selected_seed']}, best validation)")
+
+
+def _csv(value: str | None) -> list[str] | None:
+    return None if value is None else [v.strip() for v in value.split(",") if v.strip()]
 
 
 def _cmd_eval(a) -> None:
@@ -125,7 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train on cached frozen features")
     dataset_args(tr)
     tr.add_argument("--out", required=True)
-    tr.add_argument("--preset", default="offline")
+    tr.add_argument("--preset", default="offline",
+                    help="a built-in preset (offline, paper, paper-offline, dinov2-small-siglip) or a .toml file")
+    tr.add_argument("--slots", default=None, help="ablation: keep only these of sr,ar,nr (e.g. sr,ar)")
+    tr.add_argument("--sr", default=None,
+                    help="ablation: the SR sources, e.g. clip-rn101:grid,vit-b16-in21k:cls")
     tr.add_argument("--seeds", type=int, nargs="+", default=[0])
     tr.add_argument("--epochs", type=int, default=None)
     tr.set_defaults(func=_cmd_train)

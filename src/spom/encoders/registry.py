@@ -56,7 +56,7 @@ def available_backbones() -> list[str]:
 
 def _load_builtin() -> None:
     # Importing the modules registers their backbones; no weights are loaded until create_backbone.
-    from spom.encoders import efficientnet, text  # noqa: F401
+    from spom.encoders import clip_resnet, efficientnet, hf_vision, text  # noqa: F401
 
 
 def create_backbone(name: str) -> Backbone:

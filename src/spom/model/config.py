@@ -1,13 +1,18 @@
-"""Config dataclasses for the decoder and its training, and the named presets.
+"""Config dataclasses for the decoder and its training, the named presets, preset files (TOML)
+and the slot ablations.
 
 Every checkpoint stores these, so a checkpoint alone rebuilds the model.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import tomllib
 from dataclasses import asdict, dataclass, field, fields
+from importlib import resources
+from pathlib import Path
 
-from spom.encoders.representation import RepresentationConfig
+from spom.encoders.representation import SLOTS, RepresentationConfig, split_source
 from spom.errors import SpomError
 
 VARIANTS = ("contrastive", "after_only", "instruction_only")
@@ -67,10 +72,16 @@ class Preset:
 
 
 def paper_preset() -> Preset:
-    """The public code's decoder and optimiser (DESIGN.md §1), on the offline backbones until
-    the paper's own backbones are available: 196 grid tokens, d 512, 4+4 layers, 150 epochs."""
-    rep = RepresentationConfig(grid_pool=1)
-    return Preset("paper", rep, DecoderConfig(), TrainConfig())
+    """The published configuration (DESIGN.md §1), from presets/paper.toml: ViT, DINOv2 and CLIP
+    RN101 layer3 grid (196 tokens) as SR, CLIP RN101 pooled as AR, the public code's decoder and
+    optimiser. Needs the paper's weights (hub cache or local folders)."""
+    return load_preset_file(_builtin_files()["paper"])
+
+
+def paper_offline_preset() -> Preset:
+    """The public code's decoder and optimiser on the offline backbones (196 grid tokens, d 512,
+    4+4 layers, 150 epochs): the paper's decoder cost, runnable with only PyPI weights."""
+    return Preset("paper-offline", RepresentationConfig(grid_pool=1), DecoderConfig(), TrainConfig())
 
 
 def offline_preset() -> Preset:
@@ -86,10 +97,137 @@ def offline_preset() -> Preset:
     )
 
 
-PRESETS = {"offline": offline_preset, "paper": paper_preset}
+PRESETS = {"offline": offline_preset, "paper-offline": paper_offline_preset}
+
+
+def _builtin_files() -> dict:
+    """The preset files shipped in spom/presets/, by name (file stem)."""
+    folder = resources.files("spom") / "presets"
+    return {Path(f.name).stem: f for f in sorted(folder.iterdir(), key=lambda f: f.name) if f.name.endswith(".toml")}
+
+
+def preset_names() -> list[str]:
+    files = _builtin_files()
+    return ["offline", "paper"] + [n for n in list(PRESETS) + list(files) if n not in ("offline", "paper")]
 
 
 def get_preset(name: str) -> Preset:
-    if name not in PRESETS:
-        raise SpomError(f"unknown preset {name!r} (available: {', '.join(PRESETS)})")
-    return PRESETS[name]()
+    """A built-in preset by name, or a TOML preset file by path."""
+    if name in PRESETS:
+        return PRESETS[name]()
+    files = _builtin_files()
+    if name in files:
+        return load_preset_file(files[name])
+    if name.endswith(".toml") or Path(name).exists():
+        return load_preset_file(Path(name))
+    raise SpomError(f"unknown preset {name!r} (available: {', '.join(preset_names())}; or a path to a .toml file)")
+
+
+# ---- preset files ------------------------------------------------------------------------------
+# A preset file names any of: name, base (a built-in preset to start from; default: the dataclass
+# defaults, i.e. the public code's decoder and training), and tables [representation], [decoder],
+# [train] with the fields of those dataclasses. See spom/presets/*.toml.
+
+_SECTIONS = {"representation": RepresentationConfig, "decoder": DecoderConfig, "train": TrainConfig}
+
+
+def load_preset_file(path) -> Preset:
+    where = f"preset file {path}"
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SpomError(f"{where}: no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SpomError(f"{where}: cannot be read ({e})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SpomError(f"{where}: invalid TOML ({e})") from None
+    unknown = sorted(set(data) - {"name", "base", *_SECTIONS})
+    if unknown:
+        raise SpomError(f"{where}: unknown field {unknown[0]!r} (known: name, base, {', '.join(_SECTIONS)})")
+    base = data.get("base")
+    if base is None:
+        preset = Preset("custom")
+    elif isinstance(base, str) and base in PRESETS:
+        preset = PRESETS[base]()
+    else:
+        raise SpomError(f"{where}: field 'base' must name a built-in preset ({', '.join(PRESETS)}), got {base!r}")
+    name = data.get("name", Path(path.name).stem)
+    if not isinstance(name, str) or not name:
+        raise SpomError(f"{where}: field 'name' must be a non-empty string")
+    parts = {}
+    for section, cls in _SECTIONS.items():
+        values = data.get(section, {})
+        if not isinstance(values, dict):
+            raise SpomError(f"{where}: {section!r} must be a table ([{section}])")
+        current = getattr(preset, section)
+        parts[section] = dataclasses.replace(current, **_checked(values, current, section, where))
+    rep = parts["representation"]
+    folder = Path(str(path)).parent
+    rep = dataclasses.replace(rep, **{s: [_relative_to(src, folder) for src in getattr(rep, s)]
+                                      for s in (*SLOTS, "language")})
+    if parts["decoder"].variant not in VARIANTS:
+        raise SpomError(f"{where}: field 'decoder.variant' must be one of {', '.join(VARIANTS)}")
+    return Preset(name, rep, parts["decoder"], parts["train"])
+
+
+def _checked(values: dict, current, section: str, where: str) -> dict:
+    """values, each checked against the type of the field's current value."""
+    known = {f.name for f in fields(current)}
+    for key, v in values.items():
+        field_name = f"{section}.{key}"
+        if key not in known:
+            raise SpomError(f"{where}: unknown field {field_name!r} (known: {', '.join(sorted(known))})")
+        want = getattr(current, key)
+        if isinstance(want, list):
+            ok = isinstance(v, list) and all(isinstance(x, str) and _is_source(x) for x in v)
+            what = 'a list of "<backbone>:<output>" strings'
+        elif isinstance(want, bool):
+            ok, what = isinstance(v, bool), "true or false"
+        elif isinstance(want, int):
+            ok, what = isinstance(v, int) and not isinstance(v, bool), "an integer"
+        elif isinstance(want, float):
+            ok, what = isinstance(v, (int, float)) and not isinstance(v, bool), "a number"
+        else:
+            ok, what = isinstance(v, str), "a string"
+        if not ok:
+            raise SpomError(f"{where}: field {field_name!r} must be {what} (got {v!r})")
+    return {k: float(v) if isinstance(getattr(current, k), float) else v for k, v in values.items()}
+
+
+def _is_source(s: str) -> bool:
+    backbone, output = split_source(s)
+    return bool(backbone) and bool(output)
+
+
+def _relative_to(source: str, folder: Path) -> str:
+    """A local path written "./…" or "../…" in a preset file is relative to that file."""
+    backbone, output = split_source(source)
+    prefix, sep, arg = backbone.partition(":")
+    if sep and arg.startswith(("./", "../")):
+        return f"{prefix}:{(folder / arg).resolve()}:{output}"
+    return source
+
+
+# ---- ablations ---------------------------------------------------------------------------------
+
+def ablate(preset: Preset, slots: list[str] | None = None, sr: list[str] | None = None) -> Preset:
+    """Keep only the given slots of SR / AR / NR and/or replace the SR sources (the paper's
+    ablation tables); the preset's name records the change."""
+    rep, tags = preset.representation, []
+    if sr is not None:
+        bad = [s for s in sr if not _is_source(s)]
+        if bad or not sr:
+            raise SpomError(f'--sr: give "<backbone>:<output>" sources separated by commas (got {",".join(sr)!r})')
+        if slots is not None and "sr" not in slots:
+            raise SpomError("--sr: the SR slot is not among --slots")
+        rep, tags = dataclasses.replace(rep, sr=list(sr)), [f"sr={','.join(sr)}"]
+    if slots is not None:
+        unknown = [s for s in slots if s not in SLOTS]
+        if unknown or not slots:
+            raise SpomError(f"--slots: unknown slot {unknown[0] if unknown else ''!r} (choose from {', '.join(SLOTS)})")
+        rep = dataclasses.replace(rep, **{s: [] for s in SLOTS if s not in slots})
+        tags.insert(0, f"slots={','.join(slots)}")
+    if not (rep.sr or rep.ar or rep.nr):
+        raise SpomError(f"preset {preset.name!r}: no SR, AR or NR source left for the images")
+    name = f"{preset.name}[{';'.join(tags)}]" if tags else preset.name
+    return dataclasses.replace(preset, name=name, representation=rep)
