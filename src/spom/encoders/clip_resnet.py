@@ -8,9 +8,11 @@ pooling) and the causal text transformer, loading the OpenAI / open_clip state d
 
 A checkpoint is OpenAI's TorchScript `RN101.pt` (its state_dict() holds the weights; the `clip`
 package keeps it in ~/.cache/clip), or open_clip's `open_clip_model.safetensors` /
-`open_clip_pytorch_model.bin` (hub repo `timm/resnet101_clip.openai`). The architecture is read
+`open_clip_pytorch_model.bin` (hub repo `timm/resnet101_clip.openai`); `clip-rn101` prefers
+OpenAI's own download, ~/.cache/clip/RN101.pt (or $CLIP_CACHE/RN101.pt). The architecture is read
 off the tensor shapes, as OpenAI's build_model does. The text side needs CLIP's BPE tokenizer:
-`vocab.json` + `merges.txt` (or `tokenizer.json`) next to the checkpoint or in the hub repo.
+`vocab.json` + `merges.txt` (or `tokenizer.json`) next to the checkpoint or in the hub repo, or
+OpenAI's `bpe_simple_vocab_16e6.txt.gz` next to the checkpoint.
 """
 
 from __future__ import annotations
