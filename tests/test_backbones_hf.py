@@ -219,6 +219,13 @@ def test_missing_local_folder_says_how_to_provide_it(prefix, tmp_path):
         create_backbone(f"{prefix}:{tmp_path / 'gone'}")
 
 
+def test_another_familys_checkpoint_is_refused(models):
+    with pytest.raises(SpomError, match=r"is a 'dinov2' model, not a ViT model"):
+        create_backbone(f"hf-vit:{models['dinov2']}")
+    with pytest.raises(SpomError, match=r"is a 'clip' model, not a SigLIP model"):
+        create_backbone(f"hf-siglip-text:{models['clip']}")
+
+
 def test_paper_models_not_cached_offline_name_the_model_id(tmp_path):
     """The fixed names resolve to the real hub ids; offline and not cached → one line each."""
     code = ("from spom.encoders import create_backbone\nfrom spom.errors import SpomError\n"

@@ -29,21 +29,24 @@ def quiet_transformers() -> None:
     hf_logging.disable_progress_bar()
 
 
-def from_pretrained(cls, name_or_path: str, what: str, prefix: str, tower: str | None = None):
+def from_pretrained(cls, name_or_path: str, what: str, prefix: str, model_type: str, tower: str | None = None):
     """cls.from_pretrained, with a missing model turned into one line saying how to provide it.
-    tower: load one tower ("vision_config" / "text_config") of a CLIP checkpoint; the tower's
-    config gets the checkpoint's projection size (a tower config alone may not carry it)."""
+    model_type: the checkpoint's config.model_type this family reads (another family's weights
+    would load half-random). tower: one tower ("vision_config" / "text_config") of a two-tower
+    checkpoint; it gets the checkpoint's projection size (a tower config may not carry it)."""
+    from transformers import AutoConfig
+
     quiet_transformers()
     try:
-        if tower is None:
-            return cls.from_pretrained(name_or_path).eval()
-        from transformers import AutoConfig
-
-        full = AutoConfig.from_pretrained(name_or_path)
-        cfg = getattr(full, tower)
-        cfg.projection_dim = full.projection_dim
+        cfg = AutoConfig.from_pretrained(name_or_path)
+        if cfg.model_type != model_type:
+            raise SpomError(f"{name_or_path!r} is a {cfg.model_type!r} model, not a {what} ({model_type!r})")
+        if tower is not None:
+            full, cfg = cfg, getattr(cfg, tower)
+            if hasattr(full, "projection_dim"):
+                cfg.projection_dim = full.projection_dim
         return cls.from_pretrained(name_or_path, config=cfg).eval()
-    except (OSError, ValueError, RuntimeError) as e:  # missing, not cached, or not this family
+    except (OSError, ValueError, RuntimeError) as e:  # missing, not cached, or unreadable
         raise SpomError(
             f"{what} {name_or_path!r} could not be loaded ({str(e).splitlines()[0]}); with no network, "
             f"put it in the Hugging Face cache (HF_HOME) or give a local folder ('{prefix}:/path/to/folder' "
@@ -65,12 +68,13 @@ class _HFImage(Backbone):
     kind = "image"
     prefix: str
     what: str
+    model_type: str
     int_size_is_square: bool
-
     tower: str | None = None
 
     def __init__(self, name_or_path: str, label: str | None = None):
-        self.net = from_pretrained(self._model_class(), name_or_path, self.what, self.prefix, self.tower)
+        self.net = from_pretrained(self._model_class(), name_or_path, self.what, self.prefix, self.model_type,
+                                   self.tower)
         cfg = self.net.config
         self.prep = ImagePrep.from_hf(preprocessor_config(name_or_path), self._default_prep(cfg),
                                       self.int_size_is_square)
@@ -97,7 +101,7 @@ class _CLSAndPatches(_HFImage):
 
 
 class HFViT(_CLSAndPatches):
-    prefix, what = "hf-vit", "ViT model"
+    prefix, what, model_type = "hf-vit", "ViT model", "vit"
 
     def _model_class(self):
         from transformers import ViTModel
@@ -111,7 +115,7 @@ class HFViT(_CLSAndPatches):
 class HFDinov2(_CLSAndPatches):
     """Dinov2Model interpolates its position embeddings (trained at 518) to the 224 crop."""
 
-    prefix, what = "hf-dinov2", "DINOv2 model"
+    prefix, what, model_type = "hf-dinov2", "DINOv2 model", "dinov2"
     int_size_is_square = False  # BitImageProcessor: an integer size is the shorter side
 
     def _model_class(self):
@@ -124,7 +128,7 @@ class HFDinov2(_CLSAndPatches):
 
 
 class HFCLIPImage(_HFImage):
-    prefix, what, tower = "hf-clip", "CLIP model", "vision_config"
+    prefix, what, model_type, tower = "hf-clip", "CLIP model", "clip", "vision_config"
     int_size_is_square = False
 
     def _model_class(self):
@@ -144,7 +148,7 @@ class HFCLIPImage(_HFImage):
 
 
 class HFSiglipImage(_HFImage):
-    prefix, what = "hf-siglip", "SigLIP model"
+    prefix, what, model_type, tower = "hf-siglip", "SigLIP model", "siglip", "vision_config"
     int_size_is_square = True
 
     def _model_class(self):
@@ -167,12 +171,16 @@ class _HFPairedText(Backbone):
     """The text tower of a CLIP / SigLIP checkpoint: one pooled, projected embedding per text."""
 
     kind = "text"
-    tower: str | None = None
+    prefix: str
+    what: str
+    model_type: str
+    tower: str
 
     def __init__(self, name_or_path: str, label: str | None = None):
         from transformers import AutoTokenizer
 
-        self.net = from_pretrained(self._model_class(), name_or_path, self.what, self.prefix, self.tower)
+        self.net = from_pretrained(self._model_class(), name_or_path, self.what, self.prefix, self.model_type,
+                                   self.tower)
         try:
             self.tokenizer = AutoTokenizer.from_pretrained(name_or_path)
         except (OSError, ValueError) as e:
@@ -184,7 +192,7 @@ class _HFPairedText(Backbone):
 
 
 class HFCLIPText(_HFPairedText):
-    prefix, what, tower = "hf-clip-text", "CLIP model", "text_config"
+    prefix, what, model_type, tower = "hf-clip-text", "CLIP model", "clip", "text_config"
 
     def _model_class(self):
         from transformers import CLIPTextModelWithProjection
@@ -202,7 +210,7 @@ class HFCLIPText(_HFPairedText):
 
 
 class HFSiglipText(_HFPairedText):
-    prefix, what = "hf-siglip-text", "SigLIP model"
+    prefix, what, model_type, tower = "hf-siglip-text", "SigLIP model", "siglip", "text_config"
 
     def _model_class(self):
         from transformers import SiglipTextModel
