@@ -197,8 +197,13 @@ def test_clip_resnet_text_with_both_tokenizer_layouts(clip_rn, tmp_path):
     a, b = hf.encode(TEXTS)["pooled"], gz.encode(TEXTS)["pooled"]
     assert a.shape == (3, 1, 16) and torch.allclose(a, b, atol=1e-5)
     assert not torch.allclose(a[0], a[1])
-    # The embedding is read at the end-of-text token: padding after it changes nothing.
+    # The embedding is read at the end-of-text token: padding after it changes nothing, so the
+    # batch's longest text sets the length and the result is OpenAI's full-context one.
     assert torch.allclose(hf.encode(TEXTS[:1])["pooled"], a[:1], atol=1e-5)
+    enc = hf.tokenizer(TEXTS, padding="max_length", max_length=16, return_tensors="pt")
+    with torch.no_grad():
+        full = hf.model.encode_text(enc["input_ids"], enc["attention_mask"].sum(1) - 1)
+    assert torch.allclose(full[:, None], a, atol=1e-5)
 
 
 def test_clip_resnet_missing_pieces_say_what_to_provide(tmp_path):

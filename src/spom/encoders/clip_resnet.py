@@ -315,8 +315,9 @@ class CLIPResNetText(Backbone):
     @torch.no_grad()
     def encode(self, batch: list[str]) -> dict[str, torch.Tensor]:
         # <|startoftext|> text <|endoftext|>, cut at the context length; the embedding is read at
-        # the end-of-text token (the causal mask makes what follows it irrelevant).
-        enc = self.tokenizer(batch, padding="max_length", truncation=True, max_length=self.context,
+        # the end-of-text token. The causal mask makes what follows it irrelevant, so padding to
+        # the longest text gives OpenAI's 77-token result at a fraction of the cost.
+        enc = self.tokenizer(batch, padding=True, truncation=True, max_length=self.context,
                              return_tensors="pt")
         eot = enc["attention_mask"].sum(1) - 1
         return {"pooled": self.model.encode_text(enc["input_ids"], eot)[:, None, :]}
