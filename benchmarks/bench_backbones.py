@@ -65,10 +65,14 @@ class PeakRSS:
 
 # ---- the models, saved as users get them -------------------------------------------------------
 
+def _words() -> list[str]:
+    text = (INSTRUCTION + " " + NARRATIVE).lower()
+    return sorted(set(text.replace(",", " ").replace(";", " ").replace(".", " ").split()))
+
+
 def _vocab_words(n: int) -> list[str]:
-    special = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]"]
-    words = sorted(set((INSTRUCTION + " " + NARRATIVE).lower().replace(",", " ").replace(";", " ")
-                       .replace(".", " ").split()))
+    """A BERT vocabulary of n entries holding the benchmark's words (one token each, as in the real one)."""
+    special, words = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]"], _words()
     return special + words + [f"[unused{i}]" for i in range(n - len(special) - len(words))]
 
 
@@ -79,7 +83,9 @@ def save_models(folder: Path, quick: bool) -> dict[str, str]:
                               Dinov2Model, ViTConfig, ViTImageProcessorPil, ViTModel)
 
     from spom.encoders.clip_resnet import CLIPResNet, CLIPResNetConfig, _bytes_to_unicode
+    from spom.encoders.hf_vision import quiet_transformers
 
+    quiet_transformers()
     torch.manual_seed(0)
     tiny = dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=2, intermediate_size=128)
     ViTModel(ViTConfig(**(tiny if quick else {})), add_pooling_layer=False).save_pretrained(folder / "vit")
@@ -95,11 +101,19 @@ def save_models(folder: Path, quick: bool) -> dict[str, str]:
     rn = folder / "rn101"
     rn.mkdir()
     torch.save(CLIPResNet(cfg).state_dict(), rn / "open_clip_pytorch_model.bin")
+    # CLIP's BPE makes one token of each common word: merges that build the benchmark's words.
+    merges = []
+    for word in _words():
+        parts = list(word[:-1]) + [word[-1] + "</w>"]
+        while len(parts) > 1:
+            merges.append((parts[0], parts[1]))
+            parts = [parts[0] + parts[1]] + parts[2:]
+    merges = list(dict.fromkeys(merges))
     alphabet = list(_bytes_to_unicode().values())
-    vocab = alphabet + [c + "</w>" for c in alphabet]
+    vocab = alphabet + [c + "</w>" for c in alphabet] + list(dict.fromkeys("".join(m) for m in merges))
     vocab += [f"x{i}" for i in range(cfg.vocab_size - len(vocab) - 2)] + ["<|startoftext|>", "<|endoftext|>"]
     (rn / "vocab.json").write_text(json.dumps({t: i for i, t in enumerate(vocab)}))
-    (rn / "merges.txt").write_text("#version: 0.2\n")  # character-level: the cost is fixed by the 77-token context
+    (rn / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
     words = _vocab_words(30522)
     (folder / "bert").mkdir()
     (folder / "bert" / "vocab.txt").write_text("\n".join(words) + "\n")

@@ -57,6 +57,11 @@ def test_preset_file_overrides_its_base_and_resolves_relative_paths(tmp_path):
     assert p.representation.language == offline_preset().representation.language  # from the base
     assert p.decoder.d_model == 64 and p.decoder.n_heads == offline_preset().decoder.n_heads
     assert p.train.lr == 1.0 and isinstance(p.train.lr, float) and p.train.epochs == 2
+    # "the paper, but SR + AR and a smaller decoder", written as a file
+    f.write_text('base = "paper"\n[representation]\nnr = []\n[decoder]\nenc_layers = 2\n')
+    q = get_preset(str(f))
+    assert q.representation.sr == get_preset("paper").representation.sr and q.representation.nr == []
+    assert q.decoder.enc_layers == 2 and q.decoder.d_model == 512 and q.train.lr == 1e-6
 
 
 @pytest.mark.parametrize("text,message", [

@@ -124,11 +124,11 @@ def get_preset(name: str) -> Preset:
 
 
 # ---- preset files ------------------------------------------------------------------------------
-# A preset file names any of: name, base (a built-in preset to start from; default: the dataclass
-# defaults, i.e. the public code's decoder and training), and tables [representation], [decoder],
+# A preset file names any of: name, base (a built-in preset to start from, e.g. "paper"; default:
+# the dataclass defaults, i.e. the public code's decoder and training), and tables [representation], [decoder],
 # [train] with the fields of those dataclasses. See spom/presets/*.toml.
 
-_SECTIONS = {"representation": RepresentationConfig, "decoder": DecoderConfig, "train": TrainConfig}
+_SECTIONS = ("representation", "decoder", "train")
 
 
 def load_preset_file(path) -> Preset:
@@ -147,15 +147,16 @@ def load_preset_file(path) -> Preset:
     base = data.get("base")
     if base is None:
         preset = Preset("custom")
-    elif isinstance(base, str) and base in PRESETS:
-        preset = PRESETS[base]()
+    elif isinstance(base, str) and base in preset_names():
+        preset = get_preset(base)
     else:
-        raise SpomError(f"{where}: field 'base' must name a built-in preset ({', '.join(PRESETS)}), got {base!r}")
+        raise SpomError(f"{where}: field 'base' must name a built-in preset ({', '.join(preset_names())}), "
+                        f"got {base!r}")
     name = data.get("name", Path(path.name).stem)
     if not isinstance(name, str) or not name:
         raise SpomError(f"{where}: field 'name' must be a non-empty string")
     parts = {}
-    for section, cls in _SECTIONS.items():
+    for section in _SECTIONS:
         values = data.get(section, {})
         if not isinstance(values, dict):
             raise SpomError(f"{where}: {section!r} must be a table ([{section}])")
