@@ -27,8 +27,12 @@ def test_paper_preset_is_the_published_configuration():
     rep = p.representation
     assert rep.sr == ["vit-b16-in21k:cls", "dinov2-large:cls", "clip-rn101:grid"] and rep.grid_pool == 1
     assert rep.ar == ["clip-rn101:pooled"]
-    assert rep.nr == ["bert-base-uncased@128:pooler"]
-    assert rep.language == ["clip-rn101-text:pooled", "bert-base-uncased:pooler"]
+    assert rep.narrator == "hf:Salesforce/instructblip-vicuna-7b"
+    assert rep.nr == ["openai-embed:text-embedding-3-large:pooled", "bert-base-uncased@128:pooler"]
+    assert rep.language == ["clip-rn101-text:pooled", "openai-embed:text-embedding-ada-002:pooled",
+                            "bert-base-uncased:pooler"]
+    # 201 tokens an image: ViT, DINOv2, 196 grid, CLIP pooled, two NR embeddings
+    assert len(rep.sr) - 1 + 196 + len(rep.ar) + len(rep.nr) == 201
     d, t = p.decoder, p.train
     assert (d.d_model, d.n_heads, d.enc_layers, d.dec_layers, d.ff, d.dropout) == (512, 8, 4, 4, 2048, 0.4)
     assert (t.optimizer, t.lr, t.weight_decay, t.batch_size, t.epochs) == ("adam", 1e-6, 0.1, 32, 150)
