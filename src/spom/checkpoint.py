@@ -1,5 +1,6 @@
 """A checkpoint is a folder: config.json (every config, backbone ids, dataset fingerprint,
-calibration) + model.safetensors (weights). It alone rebuilds the model."""
+calibration) + model.safetensors (weights; with fine-tuned backbones, theirs too). It alone
+rebuilds the model."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ from safetensors.torch import load_file, save_file
 
 import spom
 from spom.atomic import atomic_write_json, replace_dir
+from spom.encoders.registry import create_backbone
 from spom.errors import SpomError
+from spom.finetune import FineTuned, representations
 from spom.model.config import Preset
 from spom.model.repformer import LambdaRepformer
 
@@ -20,13 +23,13 @@ FORMAT = "spom-checkpoint"
 FORMAT_VERSION = 1
 
 
-def save_checkpoint(folder, model: LambdaRepformer, preset: Preset, meta: dict) -> Path:
+def save_checkpoint(folder, model: LambdaRepformer | FineTuned, preset: Preset, meta: dict) -> Path:
     """meta: image_shapes, text_shapes, backbones, dataset, temperature, threshold, metrics."""
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
     config = {"format": FORMAT, "format_version": FORMAT_VERSION, "spom_version": spom.__version__,
-              "preset": preset.to_dict(), "representations": preset.representation.used(), **meta}
+              "preset": preset.to_dict(), "representations": representations(preset), **meta}
     save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
     atomic_write_json(tmp / "config.json", config)
     replace_dir(tmp, folder)
@@ -45,7 +48,7 @@ def resolve(path) -> Path:
     return p
 
 
-def load_checkpoint(path) -> tuple[LambdaRepformer, Preset, dict]:
+def load_checkpoint(path) -> tuple[LambdaRepformer | FineTuned, Preset, dict]:
     folder = resolve(path)
     cfg_path, weights = folder / "config.json", folder / "model.safetensors"
     for f in (cfg_path, weights):
@@ -67,6 +70,8 @@ def load_checkpoint(path) -> tuple[LambdaRepformer, Preset, dict]:
     except (KeyError, TypeError) as e:
         raise SpomError(f"{cfg_path}: incomplete checkpoint config (field {e})") from None
     model = LambdaRepformer(preset.decoder, shapes["image_shapes"], shapes["text_shapes"])
+    if preset.train.unfreeze:  # fine-tuned backbones: their weights are in model.safetensors too
+        model = FineTuned(model, preset.representation, {n: create_backbone(n) for n in preset.train.unfreeze})
     try:
         state = load_file(str(weights))
         model.load_state_dict(state)

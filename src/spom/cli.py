@@ -70,6 +70,14 @@ def _cmd_train(a) -> None:
         if a.epochs < 1:
             raise SpomError(f"--epochs: must be at least 1 (got {a.epochs})")
         preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=a.epochs))
+    if a.attention is not None:
+        preset = dataclasses.replace(preset, decoder=dataclasses.replace(preset.decoder, attention=a.attention))
+    if a.unfreeze is not None:  # named backbones, or every image backbone of the representation
+        names = a.unfreeze or preset.representation.image_backbones()
+        if not names:
+            raise SpomError("--unfreeze: this representation has no image backbone")
+        preset = dataclasses.replace(preset, train=dataclasses.replace(
+            preset.train, unfreeze=list(names), backbone_lr=a.backbone_lr or preset.train.backbone_lr))
     ds = _read(a)
     summary = train_run(ds, a.out, preset, seeds=a.seeds, cache_dir=a.cache or default_cache_dir())
     m = summary["models"]["contrastive"]
@@ -215,6 +223,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--preset", default="offline")
     tr.add_argument("--seeds", type=int, nargs="+", default=[0])
     tr.add_argument("--epochs", type=int, default=None)
+    tr.add_argument("--attention", choices=["cross", "self"], default=None,
+                    help="decoder attention (default: the preset's; 'self' is the paper's ablation)")
+    tr.add_argument("--unfreeze", nargs="*", default=None, metavar="BACKBONE",
+                    help="fine-tune these image backbones end to end (none named: all); slow, no feature cache")
+    tr.add_argument("--backbone-lr", type=float, default=None,
+                    help="learning rate of unfrozen backbones (default: the preset's, 1e-5)")
     tr.set_defaults(func=_cmd_train)
 
     ev = sub.add_parser("eval", help="evaluate a checkpoint on a dataset split")

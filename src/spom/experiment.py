@@ -15,7 +15,8 @@ from spom.features.cache import FeatureCache
 from spom.features.table import Encoders, episode_features
 from spom.metrics import mean_std
 from spom.model.config import Preset
-from spom.train import fit, predict_logits, probs_from_logits, shapes
+from spom.finetune import check_unfreeze, cost_warning, representations
+from spom.train import fit, predict_logits, probs_from_logits
 
 THRESHOLD = 0.5
 VARIANT_NAMES = {"contrastive": "λ-Repformer", "after_only": "instruction+after",
@@ -32,8 +33,9 @@ def resolve_representation(preset: Preset, ds: Dataset) -> Preset:
     return dataclasses.replace(preset, representation=rep)
 
 
-def load_tables(ds: Dataset, preset: Preset, cache_dir, splits=("train", "valid", "test"), progress=True):
-    encoders = Encoders(preset.representation)
+def load_tables(ds: Dataset, preset: Preset, cache_dir, splits=("train", "valid", "test"), progress=True,
+                encoders: Encoders | None = None):
+    encoders = encoders or Encoders(preset.representation, preset.train.unfreeze)
     cache = FeatureCache(cache_dir)
     tables = {s: episode_features(encoders, ds.split(s), cache, progress) for s in splits if s in ds.splits}
     return tables, encoders, cache
@@ -48,7 +50,12 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             raise SpomError(f"{ds.root}: {required} episode {unlabelled[0]} has no label "
                             "('succeeded' is null); unlabelled data serves predict and eval --no-labels")
     preset = resolve_representation(preset, ds)
-    tables, encoders, cache = load_tables(ds, preset, cache_dir, progress=progress)
+    encoders = Encoders(preset.representation, preset.train.unfreeze)
+    if preset.train.unfreeze:
+        check_unfreeze(preset.representation, preset.train.unfreeze, encoders.get)
+        log(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
+                         preset.train.epochs, len(seeds)))
+    tables, encoders, cache = load_tables(ds, preset, cache_dir, progress=progress, encoders=encoders)
     log(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"
         + (f", {cache.stats['corrupt']} corrupt entries recomputed" if cache.stats["corrupt"] else ""))
     if preset.representation.nr:
@@ -59,8 +66,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
     test_eps = ds.splits.get("test")
     meta_base = {"backbones": encoders.ids(), "threshold": THRESHOLD,
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
-    image_shapes, text_shapes = shapes(tables["train"])
-    summary = {"preset": preset.name, "representations": preset.representation.used(),
+    summary = {"preset": preset.name, "representations": representations(preset),
                "seeds": list(seeds), "models": {}}
     for variant in variants:
         decoder = dataclasses.replace(preset.decoder, variant=variant)
@@ -70,7 +76,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
         for seed in seeds:
             tcfg = dataclasses.replace(preset.train, seed=seed)
             model, hist = fit(decoder, tcfg, tables["train"], tables["valid"], train_tasks, progress,
-                              desc=f"{VARIANT_NAMES[variant]} seed {seed}")
+                              desc=f"{VARIANT_NAMES[variant]} seed {seed}", encoders=encoders)
             run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
                    "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
             if test_eps:
@@ -79,7 +85,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                 run["_probs"] = probs
             ckpt = save_checkpoint(vdir / f"seed{seed}" / "checkpoint", model,
                                    dataclasses.replace(vpreset, train=tcfg),
-                                   {**meta_base, "image_shapes": image_shapes, "text_shapes": text_shapes,
+                                   {**meta_base, "image_shapes": model.image_shapes, "text_shapes": model.text_shapes,
                                     "temperature": hist["temperature"], "history": hist["history"],
                                     "metrics": {k: v for k, v in run.items() if not k.startswith("_")}})
             run["checkpoint"] = str(ckpt)

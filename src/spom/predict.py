@@ -19,7 +19,8 @@ class Predictor:
         self.config = config
         self.threshold = float(config.get("threshold", 0.5))
         self.temperature = float(config.get("temperature", 1.0))
-        self.encoders = Encoders(preset.representation)
+        # Fine-tuned backbones run inside the model (on pixels), with the checkpoint's weights.
+        self.encoders = Encoders(preset.representation, preset.train.unfreeze)
         self.encoders.shapes = {s: tuple(v) for s, v in config.get("image_shapes", {}).items()}
 
     @classmethod

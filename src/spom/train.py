@@ -1,5 +1,6 @@
-"""Training on cached frozen features: model selection on validation accuracy, temperature
-calibration on validation, test evaluated with the selected model, mean ± std over seeds."""
+"""Training on cached frozen features (on pixels for fine-tuned backbones, finetune.py): model
+selection on validation accuracy, temperature calibration on validation, test evaluated with the
+selected model, mean ± std over seeds."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from spom.features.table import FeatureTable
+from spom.features.table import PIXELS, Encoders, FeatureTable
+from spom.finetune import FineTuned, decoder_shapes
 from spom.model.config import DecoderConfig, TrainConfig
 from spom.model.repformer import LambdaRepformer
 
@@ -30,7 +32,9 @@ def batch_inputs(table: FeatureTable, idx: torch.Tensor, instr: torch.Tensor | N
 
 
 @torch.no_grad()
-def predict_logits(model: LambdaRepformer, table: FeatureTable, batch_size: int = 256) -> torch.Tensor:
+def predict_logits(model: LambdaRepformer, table: FeatureTable, batch_size: int | None = None) -> torch.Tensor:
+    if batch_size is None:  # pixels run through a backbone: smaller batches bound the memory
+        batch_size = 32 if any(s.startswith(PIXELS) for s in table.before) else 256
     model.eval()
     out = [model(*batch_inputs(table, torch.arange(i, min(i + batch_size, len(table)))))
            for i in range(0, len(table), batch_size)]
@@ -73,18 +77,33 @@ def swap_candidates(table: FeatureTable, tasks: list[str | None], k: int = 3) ->
 
 
 def make_optimizer(model, cfg: TrainConfig):
+    params = model.param_groups(cfg.lr, cfg.weight_decay, cfg.backbone_lr) \
+        if isinstance(model, FineTuned) else model.parameters()
     if cfg.optimizer == "adam":  # coupled L2, as the public code's torch.optim.Adam(weight_decay=0.1)
-        return torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def make_model(decoder: DecoderConfig, cfg: TrainConfig, table: FeatureTable, encoders: Encoders | None):
+    """The decoder alone on cached features, or wrapped with fresh copies of the backbones that
+    cfg.unfreeze fine-tunes (each seed starts from the pretrained weights)."""
+    image, text = shapes(table)
+    if not cfg.unfreeze:
+        return LambdaRepformer(decoder, image, text)
+    backbones = {n: copy.deepcopy(encoders.get(n)) for n in cfg.unfreeze}
+    return FineTuned(LambdaRepformer(decoder, decoder_shapes(image, encoders.rep, backbones), text),
+                     encoders.rep, backbones)
 
 
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
-        train_tasks: list[str | None], progress: bool = True, desc: str = "train") -> tuple[LambdaRepformer, dict]:
-    """Train one model; returns the best-validation-accuracy model and its history."""
+        train_tasks: list[str | None], progress: bool = True, desc: str = "train",
+        encoders: Encoders | None = None) -> tuple[LambdaRepformer | FineTuned, dict]:
+    """Train one model; returns the best-validation-accuracy model and its history. With
+    cfg.unfreeze, the tables hold those backbones' pixels and encoders supplies the backbones."""
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model = LambdaRepformer(decoder, *shapes(train))
+    model = make_model(decoder, cfg, train, encoders)
     opt = make_optimizer(model, cfg)
     y = train.labels
     n_pos = float(y.sum())

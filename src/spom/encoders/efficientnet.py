@@ -36,6 +36,7 @@ def preprocess(images: list[np.ndarray], size: int) -> torch.Tensor:
 
 class EfficientNetLite(Backbone):
     kind = "image"
+    trainable = True
 
     def __init__(self, variant: str = "efficientnet-lite0", size: int = 224):
         from efficientnet_lite_pytorch import EfficientNet
@@ -52,8 +53,14 @@ class EfficientNetLite(Backbone):
 
     @torch.no_grad()
     def encode(self, batch: list[np.ndarray]) -> dict[str, torch.Tensor]:
+        return self.forward_batch(self.preprocess(batch))
+
+    def preprocess(self, batch: list[np.ndarray]) -> torch.Tensor:
+        return preprocess(batch, self.size)
+
+    def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
         net = self.net
-        x = net._swish(net._bn0(net._conv_stem(preprocess(batch, self.size))))
+        x = net._swish(net._bn0(net._conv_stem(pixels)))
         grid = None
         for i, block in enumerate(net._blocks):
             x = block(x)

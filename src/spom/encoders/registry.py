@@ -24,8 +24,22 @@ class Backbone:
     # output name → (tokens, dim); text outputs with tokens > 1 come with a "<name>_mask".
     outputs: dict[str, tuple[int, int]]
 
+    # Image backbones that can be fine-tuned end to end (finetune.py) set trainable and provide
+    # `net` (the nn.Module with the weights), `preprocess` and `forward_batch`, where
+    # encode(batch) == forward_batch(preprocess(batch)) without gradients.
+    trainable: bool = False
+    net: torch.nn.Module
+
     @torch.no_grad()
     def encode(self, batch: list) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def preprocess(self, batch: list) -> torch.Tensor:
+        """RGB uint8 arrays → the pixel tensor forward_batch takes (fixed, so computed once)."""
+        raise NotImplementedError
+
+    def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The outputs of encode, differentiable with respect to `net`."""
         raise NotImplementedError
 
 

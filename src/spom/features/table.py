@@ -14,17 +14,21 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm.auto import tqdm
 
+from spom.data.images import load_rgb
 from spom.encoders.registry import Backbone, create_backbone
 from spom.encoders.representation import RepresentationConfig, split_source
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
 from spom.features.extract import encode_cached
 
+PIXELS = "pixels:"  # "pixels:<backbone>": a fine-tuned backbone's preprocessed images, N×C×H×W
+
 
 @dataclass
 class FeatureTable:
-    before: dict[str, torch.Tensor]  # source → N×T×D (SR, AR and NR sources)
+    before: dict[str, torch.Tensor]  # source → N×T×D (SR, AR and NR sources), or PIXELS + backbone
     after: dict[str, torch.Tensor]
     texts: dict[str, torch.Tensor]  # language source → U×T×D
     text_mask: torch.Tensor  # U×(sum of language tokens), True = real token
@@ -38,10 +42,12 @@ class FeatureTable:
 
 
 class Encoders:
-    """The backbones a representation needs, created on first use and kept."""
+    """The backbones a representation needs, created on first use and kept. Image backbones in
+    `unfrozen` are fine-tuned (finetune.py): their images stay pixels, never cached features."""
 
-    def __init__(self, rep: RepresentationConfig):
+    def __init__(self, rep: RepresentationConfig, unfrozen=()):
         self.rep = rep
+        self.unfrozen = set(unfrozen)
         self._made: dict[str, Backbone] = {}
         self._narrator = None
         # Feature shapes a checkpoint recorded (source → (tokens, dim)): the size of an NR source
@@ -77,10 +83,20 @@ def _stack(rows: list[dict], output: str) -> torch.Tensor:
     return torch.from_numpy(np.stack([r[output] for r in rows]).astype(np.float32))
 
 
+def _pixels(backbone: Backbone, images: list, progress, desc) -> torch.Tensor:
+    """A fine-tuned backbone's input: each image preprocessed once and kept in memory."""
+    chunks = range(0, len(images), 64)
+    return torch.cat([backbone.preprocess([load_rgb(im) for im in images[i:i + 64]])
+                      for i in tqdm(chunks, desc=desc, unit="batch", disable=not progress, leave=False)])
+
+
 def _image_sources(encoders: Encoders, images: list, cache, progress, desc) -> dict[str, torch.Tensor]:
     rep = encoders.rep
     out = {}
     for name in rep.image_backbones():
+        if name in encoders.unfrozen:
+            out[PIXELS + name] = _pixels(encoders.get(name), images, progress, f"{desc} {name} pixels")
+            continue
         rows = encode_cached(encoders.get(name), images, cache, progress=progress, desc=f"{desc} {name}")
         for src in rep.image_sources():
             bb, output = split_source(src)

@@ -11,6 +11,7 @@ from spom.encoders.representation import RepresentationConfig
 from spom.errors import SpomError
 
 VARIANTS = ("contrastive", "after_only", "instruction_only")
+ATTENTIONS = ("cross", "self")
 
 
 @dataclass
@@ -32,6 +33,9 @@ class DecoderConfig:
     # explicit per-token change signal (grid tokens are aligned, the camera is fixed). The public
     # code has none; on 840 training episodes the cross-attention alone does not find it reliably.
     explicit_difference: bool = False
+    # "cross": each stage an encoder-decoder Transformer (the public code). "self": the paper's
+    # attention ablation, self-attention over [src; tgt] at the same parameter budget (repformer.py).
+    attention: str = "cross"
 
 
 @dataclass
@@ -45,6 +49,10 @@ class TrainConfig:
     # language space, so antonyms first) and labelled failure, as SP-RT-1 built its negatives.
     swap_augment: float = 0.0
     seed: int = 0
+    # Image backbones fine-tuned end to end with the decoder (the paper's unfrozen table; no
+    # feature cache for them, finetune.py), at their own small learning rate.
+    unfreeze: list[str] = field(default_factory=list)
+    backbone_lr: float = 1e-5
 
 
 @dataclass
