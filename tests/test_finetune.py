@@ -1,0 +1,129 @@
+"""Unfrozen backbones: `spom train --unfreeze` fine-tunes EfficientNet-Lite0 with the decoder, the
+checkpoint holds the fine-tuned weights, and spom.load predicts with them.
+
+EfficientNet-Lite0 runs at 64×64 here (its real weights and code, registered under a test name)
+so that fine-tuning on the CPU takes seconds.
+"""
+
+import contextlib
+import dataclasses
+import io
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import spom
+from conftest import tiny_preset, write_synthetic
+from spom.cli import main
+from spom.data.layout import read_dataset
+from spom.encoders.efficientnet import EfficientNetLite
+from spom.encoders.registry import Backbone, create_backbone, register
+from spom.encoders.representation import RepresentationConfig
+from spom.errors import SpomError
+from spom.experiment import train_run
+from spom.metrics import classification_report
+from spom.model import config
+
+SMALL = "efficientnet-lite0-64px"
+register(SMALL)(lambda: EfficientNetLite("efficientnet-lite0", size=64))
+
+
+class MeanColour(Backbone):
+    """An image backbone with frozen features only (no preprocess / forward_batch)."""
+
+    kind, id, outputs = "image", "mean-colour/v1", {"pooled": (1, 3)}
+
+    @torch.no_grad()
+    def encode(self, batch):
+        return {"pooled": torch.tensor(np.stack([im.reshape(-1, 3).mean(0) / 255 for im in batch]),
+                                       dtype=torch.float32)[:, None]}
+
+
+register("mean-colour")(MeanColour)
+
+
+def small_preset(sr=(f"{SMALL}:pooled", f"{SMALL}:grid")):
+    p = tiny_preset(epochs=2)
+    rep = RepresentationConfig(sr=list(sr), nr=[], grid_pool=2)
+    return dataclasses.replace(p, name="small", representation=rep,
+                               train=dataclasses.replace(p.train, backbone_lr=1e-3))
+
+
+@pytest.fixture(scope="module")
+def finetuned(tmp_path_factory):
+    """`spom train --unfreeze` (all image backbones) on a small synthetic dataset."""
+    tmp = tmp_path_factory.mktemp("finetune")
+    data = write_synthetic(tmp / "data", counts=(("train", 12), ("valid", 4), ("test", 6)))
+    out = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
+        mp.setitem(config.PRESETS, "small", small_preset)
+        code = main(["train", "--data", str(data), "--out", str(tmp / "run"), "--preset", "small",
+                     "--unfreeze", "--backbone-lr", "1e-3", "--cache", str(tmp / "cache")])
+    assert code == 0
+    return {"data": data, "run": tmp / "run", "cache": tmp / "cache", "stdout": out.getvalue()}
+
+
+def test_cost_warning_is_printed_before_training(finetuned):
+    lines = finetuned["stdout"].splitlines()
+    warning = [ln for ln in lines if ln.startswith("warning:")]
+    assert len(warning) == 1 and lines.index(warning[0]) == 0
+    assert f"fine-tuning {SMALL} end to end" in warning[0] and "~32 images an epoch" in warning[0]
+    assert "no feature cache" in warning[0]
+
+
+def test_checkpoint_holds_changed_backbone_weights_and_says_fine_tuned(finetuned):
+    ck = finetuned["run"] / "checkpoint"
+    cfg = json.loads((ck / "config.json").read_text())
+    assert cfg["preset"]["train"]["unfreeze"] == [SMALL] and cfg["preset"]["train"]["backbone_lr"] == 1e-3
+    assert cfg["representations"]["fine_tuned"] == [SMALL]
+    assert cfg["image_shapes"] == {f"{SMALL}:pooled": [1, 1280], f"{SMALL}:grid": [4, 112]}
+    state = load_file(str(ck / "model.safetensors"))
+    net = create_backbone(SMALL).net
+    pretrained = net.state_dict()
+    tuned = {k.split(".", 2)[2]: v for k, v in state.items() if k.startswith(f"nets.{SMALL}.")}
+    assert set(tuned) == set(pretrained)
+    changed = {k for k, v in pretrained.items() if not torch.equal(v, tuned[k])}
+    # every weight on the way to the features moved (the classifier _fc is not used); the
+    # BatchNorm statistics stayed (the backbone runs in eval mode)
+    assert changed == {k for k, _ in net.named_parameters() if not k.startswith("_fc.")}
+    assert any(k.startswith("decoder.") for k in state)
+    # the feature cache holds no features of the fine-tuned backbone, only the language ones
+    assert len([p for p in finetuned["cache"].iterdir() if p.is_dir()]) == 1
+
+
+def test_loaded_model_reproduces_training_predictions_and_differs_from_frozen(finetuned, capsys):
+    pred = spom.load(finetuned["run"])
+    assert pred.representations["fine_tuned"] == [SMALL]
+    eps = read_dataset(finetuned["data"]).split("test")
+    probs = pred.predict_episodes(eps, progress=False)
+    metrics = json.loads((finetuned["run"] / "checkpoint/config.json").read_text())["metrics"]["test"]
+    again = classification_report([e.label for e in eps], probs, pred.threshold)
+    assert again["brier"] == pytest.approx(metrics["brier"], abs=1e-9)  # the same probabilities as in training
+    one = pred.predict(eps[0].instruction, eps[0].before, eps[0].after)
+    assert one == pytest.approx(probs[0], abs=1e-6)
+
+    frozen = spom.load(finetuned["run"])  # the same decoder on the pretrained backbone
+    frozen.model.nets[SMALL].load_state_dict(create_backbone(SMALL).net.state_dict())
+    assert np.abs(frozen.predict_episodes(eps, progress=False) - probs).max() > 1e-4
+
+    code = main(["predict", "--checkpoint", str(finetuned["run"]), "--instruction", eps[0].instruction,
+                 "--before", str(eps[0].before), "--after", str(eps[0].after), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["p_success"] == pytest.approx(one, abs=1e-6)
+    assert out["representations"]["fine_tuned"] == [SMALL]
+
+
+def test_backbones_that_cannot_be_unfrozen_give_one_line_errors(tmp_path, capsys):
+    data = write_synthetic(tmp_path / "data", counts=(("train", 4), ("valid", 2)))
+    p = small_preset(sr=["mean-colour:pooled"])
+    p = dataclasses.replace(p, train=dataclasses.replace(p.train, unfreeze=["mean-colour"]))
+    with pytest.raises(SpomError, match="backbone 'mean-colour' cannot be unfrozen") as e:
+        train_run(read_dataset(data), tmp_path / "run", p, cache_dir=tmp_path / "c", log=lambda *_: None)
+    assert "\n" not in str(e.value) and not (tmp_path / "run").exists()
+    code = main(["train", "--data", str(data), "--out", str(tmp_path / "r2"), "--unfreeze", "minilm-l6"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert err[0].startswith("spom: error: --unfreeze minilm-l6: not an image backbone") and "efficientnet-lite0" in err[0]
