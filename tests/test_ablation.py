@@ -7,10 +7,13 @@ import pytest
 import torch
 
 import spom
+from conftest import write_synthetic
 from spom.checkpoint import load_checkpoint, save_checkpoint
 from spom.cli import main
 from spom.data.layout import read_dataset
+from spom.encoders.representation import RepresentationConfig
 from spom.errors import SpomError
+from spom.model import config
 from spom.model.config import offline_preset, paper_preset
 from spom.model.repformer import LambdaRepformer, SelfAttentionStage, self_attention_layers
 
@@ -103,3 +106,44 @@ def test_spom_train_attention_self_trains_and_predicts(synthetic_dataset, tmp_pa
     assert len(set(probs.round(6))) > 1  # not one constant answer
     hist = json.loads((tmp_path / "run/checkpoint/config.json").read_text())["history"]
     assert len(hist) == 2 and all(h["loss"] > 0 for h in hist)
+
+
+def tiny_paper_preset():
+    """The paper preset's decoder shape (4+4 layers, 8 heads, post-LN, dropout 0.4, Adam with
+    coupled L2) at d 32 / FF 64, with SR, AR and NR all present on offline backbones (the grid
+    pooled to 7×7 so that it runs in seconds)."""
+    p = paper_preset()
+    rep = RepresentationConfig(sr=["efficientnet-lite0:grid"], ar=["efficientnet-lite0:pooled"],  # AR stand-in
+                               nr=["minilm-l6:pooled"], language=["minilm-l6:tokens", "minilm-l6:pooled"],
+                               grid_pool=2)
+    return dataclasses.replace(p, name="paper-tiny", representation=rep,
+                               decoder=dataclasses.replace(p.decoder, d_model=32, ff=64),
+                               train=dataclasses.replace(p.train, epochs=2, batch_size=4))
+
+
+def test_paper_shaped_decoder_with_sr_ar_nr_end_to_end(tmp_path, capsys, monkeypatch):
+    data = write_synthetic(tmp_path / "data", counts=(("train", 12), ("valid", 4), ("test", 4)), narratives=True)
+    monkeypatch.setitem(config.PRESETS, "paper-tiny", tiny_paper_preset)
+    code = main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--preset", "paper-tiny",
+                 "--cache", str(tmp_path / "cache")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    want = {"SR": ["efficientnet-lite0:grid"], "AR": ["efficientnet-lite0:pooled"], "NR": ["minilm-l6:pooled"],
+            "language": ["minilm-l6:tokens", "minilm-l6:pooled"]}
+    assert f"representations used: {json.dumps(want)}" in out
+    cfg = json.loads((tmp_path / "run/checkpoint/config.json").read_text())
+    d = cfg["preset"]["decoder"]
+    assert (d["enc_layers"], d["dec_layers"], d["n_heads"], d["attention"]) == (4, 4, 8, "cross")
+    assert cfg["image_shapes"] == {"efficientnet-lite0:grid": [49, 112], "efficientnet-lite0:pooled": [1, 1280],
+                                   "nr:minilm-l6:pooled": [1, 384]}
+    assert len(cfg["history"]) == 2
+    ep = read_dataset(data).split("test")[1]
+    code = main(["predict", "--checkpoint", str(tmp_path / "run"), "--instruction", ep.instruction,
+                 "--before", str(ep.before), "--after", str(ep.after), "--json",
+                 "--narrative-before", ep.extra["narrative_before"], "--narrative-after", ep.extra["narrative_after"]])
+    res = json.loads(capsys.readouterr().out)
+    assert code == 0 and 0 <= res["p_success"] <= 1 and res["representations"] == want
+    pred = spom.load(tmp_path / "run")
+    assert len(pred.model.contrast.encoder.layers) == 4 == len(pred.model.align.decoder.layers)
+    assert res["p_success"] == pytest.approx(pred.predict(ep.instruction, ep.before, ep.after,
+                                                          ep.extra["narrative_before"], ep.extra["narrative_after"]))
