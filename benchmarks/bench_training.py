@@ -8,6 +8,10 @@ Both include fit's per-epoch validation pass and best-model copy; the validation
 shared (built once), so the recompute side is if anything flattered. Rounds interleave the
 two; figures are medians, the ratio is the median of per-round ratios.
 
+Then the paper-size decoder's training step (d 512, 4+4 layers, FF 2048; the paper's 201 image
+tokens and 3 language tokens at their real widths, random inputs; batch 32, forward + backward
++ Adam step) with cross-attention (the public code) and with self-attention (the ablation).
+
     python benchmarks/bench_training.py [--quick]
 """
 
@@ -24,8 +28,44 @@ from spom.data.layout import read_dataset
 from spom.experiment import resolve_representation
 from spom.features.cache import FeatureCache
 from spom.features.table import Encoders, episode_features
-from spom.model.config import offline_preset
-from spom.train import fit
+from spom.model.config import offline_preset, paper_preset
+from spom.model.repformer import LambdaRepformer
+from spom.train import fit, make_optimizer
+
+# The paper's λ-representation (DESIGN.md §1): source → (tokens, width).
+PAPER_IMAGE = {"vit:cls": (1, 768), "dinov2:cls": (1, 1024), "clip:grid": (196, 1024), "clip:pooled": (1, 512),
+               "nr:text-embedding-3-large": (1, 3072), "nr:bert:pooler": (1, 768)}
+PAPER_TEXT = {"clip:text": (1, 512), "text-embedding-ada-002": (1, 1536), "bert:pooler": (1, 768)}
+
+
+def decoder_steps(batch: int, rounds: int) -> dict:
+    """Training step seconds of the paper-size decoder, cross vs self attention, interleaved."""
+    import torch
+    import torch.nn.functional as F
+
+    preset, g = paper_preset(), torch.Generator().manual_seed(0)
+    inputs = [{s: torch.randn(batch, *shape, generator=g) for s, shape in PAPER_IMAGE.items()} for _ in range(2)]
+    texts = {s: torch.randn(batch, *shape, generator=g) for s, shape in PAPER_TEXT.items()}
+    mask, y = torch.ones(batch, len(PAPER_TEXT), dtype=torch.bool), torch.arange(batch) % 2
+    steps, params = {}, {}
+    for attention in ("cross", "self"):
+        model = LambdaRepformer(dataclasses.replace(preset.decoder, attention=attention), PAPER_IMAGE, PAPER_TEXT)
+        opt = make_optimizer(model.train(), preset.train)
+
+        def step(model=model, opt=opt):
+            loss = F.cross_entropy(model(*inputs, texts, mask), y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        step()  # warm-up
+        steps[attention], params[attention] = step, sum(p.numel() for p in model.parameters())
+    times = {a: [] for a in steps}
+    for _ in range(rounds):
+        for a, step in steps.items():
+            times[a].append(timed(step)[0])
+    return {"batch": batch, "params": params, "step_s": times,
+            "step_median_s": {a: median(t) for a, t in times.items()}}
 
 
 def main():
@@ -57,6 +97,7 @@ def main():
             t_recompute.append(timed(recompute_epoch)[0])
             ratios.append(t_recompute[-1] / t_cached[-1])
 
+    dec = decoder_steps(2 if args.quick else 32, 1 if args.quick else 3)
     n = counts["train"]
     rows = [("train / valid episodes", f"{n} / {counts['valid']}"), ("rounds", rounds),
             ("first feature build, cold cache (s)", build_s),
@@ -66,13 +107,20 @@ def main():
             ("cached epoch (samples/s)", n / median(t_cached)),
             ("noise: cached epoch max / min", max(t_cached) / min(t_cached)),
             ("30-epoch preset: cached (min)", 30 * median(t_cached) / 60),
-            ("30-epoch preset: recompute (min)", 30 * median(t_recompute) / 60)]
+            ("30-epoch preset: recompute (min)", 30 * median(t_recompute) / 60),
+            ("paper decoder, cross: params (M)", dec["params"]["cross"] / 1e6),
+            ("paper decoder, self: params (M)", dec["params"]["self"] / 1e6),
+            (f"paper decoder, cross: step at batch {dec['batch']} (s)", dec["step_median_s"]["cross"]),
+            (f"paper decoder, self: step at batch {dec['batch']} (s)", dec["step_median_s"]["self"]),
+            ("paper decoder, self / cross step", dec["step_median_s"]["self"] / dec["step_median_s"]["cross"]),
+            ("paper decoder, cross: 150 SP-RT-1 epochs (h)",
+             150 * 11915 / dec["batch"] * dec["step_median_s"]["cross"] / 3600)]
     data = {"preset": "offline", "representation": preset.representation.to_dict(),
             "train_episodes": n, "valid_episodes": counts["valid"], "rounds": rounds,
             "feature_build_cold_s": build_s, "epoch_cached_s": t_cached,
             "epoch_recompute_s": t_recompute, "recompute_over_cached": ratios,
             "epoch_cached_median_s": median(t_cached), "epoch_recompute_median_s": median(t_recompute),
-            "recompute_over_cached_median": median(ratios)}
+            "recompute_over_cached_median": median(ratios), "paper_decoder_training_step": dec}
     report("training", rows, data, started, args.quick)
 
 
