@@ -127,3 +127,7 @@ def test_backbones_that_cannot_be_unfrozen_give_one_line_errors(tmp_path, capsys
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     assert err[0].startswith("spom: error: --unfreeze minilm-l6: not an image backbone") and "efficientnet-lite0" in err[0]
+    code = main(["train", "--data", str(data), "--out", str(tmp_path / "r3"), "--backbone-lr", "1e-4"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == ["spom: error: --backbone-lr: only with --unfreeze (frozen backbones are not trained)"]
+    assert not (tmp_path / "r2").exists() and not (tmp_path / "r3").exists()

@@ -72,12 +72,15 @@ def _cmd_train(a) -> None:
         preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=a.epochs))
     if a.attention is not None:
         preset = dataclasses.replace(preset, decoder=dataclasses.replace(preset.decoder, attention=a.attention))
+    if a.backbone_lr is not None and a.unfreeze is None:
+        raise SpomError("--backbone-lr: only with --unfreeze (frozen backbones are not trained)")
     if a.unfreeze is not None:  # named backbones, or every image backbone of the representation
         names = a.unfreeze or preset.representation.image_backbones()
         if not names:
             raise SpomError("--unfreeze: this representation has no image backbone")
-        preset = dataclasses.replace(preset, train=dataclasses.replace(
-            preset.train, unfreeze=list(names), backbone_lr=a.backbone_lr or preset.train.backbone_lr))
+        lr = preset.train.backbone_lr if a.backbone_lr is None else a.backbone_lr
+        preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, unfreeze=list(names),
+                                                                       backbone_lr=lr))
     ds = _read(a)
     summary = train_run(ds, a.out, preset, seeds=a.seeds, cache_dir=a.cache or default_cache_dir())
     m = summary["models"]["contrastive"]
@@ -217,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--strict", action="store_true", help="malformed episodes are an error")
         q.add_argument("--cache", default=None, help="feature cache folder (default: $SPOM_CACHE or ~/.cache/spom/features)")
 
-    tr = sub.add_parser("train", help="train on cached frozen features")
+    tr = sub.add_parser("train", help="train on cached frozen features (or fine-tune with --unfreeze)")
     dataset_args(tr)
     tr.add_argument("--out", required=True)
     tr.add_argument("--preset", default="offline")

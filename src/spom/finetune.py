@@ -99,7 +99,7 @@ class FineTuned(nn.Module):
         for name, bb in self.backbones.items():
             key = PIXELS + name
             n = len(before[key])
-            out = bb.forward_batch(torch.cat([before.pop(key), after.pop(key)]))  # one pass for both
+            out = bb.forward_batch(torch.cat([before.pop(key), after.pop(key)]).float())  # one pass for both
             for src, output in self.sources[name]:
                 t = _pool_grid(out[output], self.grid_pool) if output == "grid" else out[output]
                 before[src], after[src] = t[:n], t[n:]

@@ -84,9 +84,10 @@ def _stack(rows: list[dict], output: str) -> torch.Tensor:
 
 
 def _pixels(backbone: Backbone, images: list, progress, desc) -> torch.Tensor:
-    """A fine-tuned backbone's input: each image preprocessed once and kept in memory."""
+    """A fine-tuned backbone's input: each image preprocessed once and kept in memory, as float16
+    (half the memory; train and predict both go through here, so they see the same values)."""
     chunks = range(0, len(images), 64)
-    return torch.cat([backbone.preprocess([load_rgb(im) for im in images[i:i + 64]])
+    return torch.cat([backbone.preprocess([load_rgb(im) for im in images[i:i + 64]]).half()
                       for i in tqdm(chunks, desc=desc, unit="batch", disable=not progress, leave=False)])
 
 
