@@ -12,6 +12,9 @@ Then the paper-size decoder's training step (d 512, 4+4 layers, FF 2048; the pap
 tokens and 3 language tokens at their real widths, random inputs; batch 32, forward + backward
 + Adam step) with cross-attention (the public code) and with self-attention (the ablation).
 
+Last, the cost of `--unfreeze`: an offline-preset training step at batch 32 on cached features
+vs the same step fine-tuning EfficientNet-Lite0 on 224×224 pixels (64 images a step).
+
     python benchmarks/bench_training.py [--quick]
 """
 
@@ -36,6 +39,46 @@ from spom.train import fit, make_optimizer
 PAPER_IMAGE = {"vit:cls": (1, 768), "dinov2:cls": (1, 1024), "clip:grid": (196, 1024), "clip:pooled": (1, 512),
                "nr:text-embedding-3-large": (1, 3072), "nr:bert:pooler": (1, 768)}
 PAPER_TEXT = {"clip:text": (1, 512), "text-embedding-ada-002": (1, 1536), "bert:pooler": (1, 768)}
+
+
+def finetune_steps(batch: int, rounds: int) -> dict:
+    """Offline-preset training step seconds: decoder on features vs fine-tuning the backbone."""
+    import torch
+    import torch.nn.functional as F
+
+    from spom.encoders.registry import create_backbone
+    from spom.features.table import PIXELS
+    from spom.finetune import FineTuned, decoder_shapes
+
+    preset, name, g = offline_preset(), "efficientnet-lite0", torch.Generator().manual_seed(0)
+    rep = preset.representation.without_nr()
+    bb = create_backbone(name)
+    text = {"minilm-l6:tokens": (16, 384), "minilm-l6:pooled": (1, 384)}
+    image = decoder_shapes({PIXELS + name: (3, bb.size, bb.size)}, rep, {name: bb})
+    texts = {s: torch.randn(batch, *shape, generator=g) for s, shape in text.items()}
+    mask, y = torch.ones(batch, 17, dtype=torch.bool), torch.arange(batch) % 2
+    feats = [{s: torch.randn(batch, *shape, generator=g) for s, shape in image.items()} for _ in range(2)]
+    pixels = [{PIXELS + name: torch.rand(batch, 3, bb.size, bb.size, generator=g) * 2 - 1} for _ in range(2)]
+    frozen = LambdaRepformer(preset.decoder, image, text)
+    tuned = FineTuned(LambdaRepformer(preset.decoder, image, text), rep, {name: bb})
+    cfg = dataclasses.replace(preset.train, unfreeze=[name])
+    steps = {}
+    for label, model, inputs in (("frozen", frozen, feats), ("unfrozen", tuned, pixels)):
+        opt = make_optimizer(model.train(), cfg)
+
+        def step(model=model, opt=opt, inputs=inputs):
+            loss = F.cross_entropy(model(*inputs, texts, mask), y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        step()  # warm-up
+        steps[label] = step
+    times = {a: [] for a in steps}
+    for _ in range(rounds):
+        for a, step in steps.items():
+            times[a].append(timed(step)[0])
+    return {"batch": batch, "step_s": times, "step_median_s": {a: median(t) for a, t in times.items()}}
 
 
 def decoder_steps(batch: int, rounds: int) -> dict:
@@ -98,6 +141,8 @@ def main():
             ratios.append(t_recompute[-1] / t_cached[-1])
 
     dec = decoder_steps(2 if args.quick else 32, 1 if args.quick else 3)
+    ft = finetune_steps(2 if args.quick else 32, 1 if args.quick else 3)
+    ft_ratio = ft["step_median_s"]["unfrozen"] / ft["step_median_s"]["frozen"]
     n = counts["train"]
     rows = [("train / valid episodes", f"{n} / {counts['valid']}"), ("rounds", rounds),
             ("first feature build, cold cache (s)", build_s),
@@ -114,13 +159,18 @@ def main():
             (f"paper decoder, self: step at batch {dec['batch']} (s)", dec["step_median_s"]["self"]),
             ("paper decoder, self / cross step", dec["step_median_s"]["self"] / dec["step_median_s"]["cross"]),
             ("paper decoder, cross: 150 SP-RT-1 epochs (h)",
-             150 * 11915 / dec["batch"] * dec["step_median_s"]["cross"] / 3600)]
+             150 * 11915 / dec["batch"] * dec["step_median_s"]["cross"] / 3600),
+            (f"offline step at batch {ft['batch']}, frozen (s)", ft["step_median_s"]["frozen"]),
+            (f"offline step at batch {ft['batch']}, unfrozen EfficientNet (s)", ft["step_median_s"]["unfrozen"]),
+            ("unfrozen / frozen step", ft_ratio),
+            ("unfrozen: images/s (before + after)", 2 * ft["batch"] / ft["step_median_s"]["unfrozen"])]
     data = {"preset": "offline", "representation": preset.representation.to_dict(),
             "train_episodes": n, "valid_episodes": counts["valid"], "rounds": rounds,
             "feature_build_cold_s": build_s, "epoch_cached_s": t_cached,
             "epoch_recompute_s": t_recompute, "recompute_over_cached": ratios,
             "epoch_cached_median_s": median(t_cached), "epoch_recompute_median_s": median(t_recompute),
-            "recompute_over_cached_median": median(ratios), "paper_decoder_training_step": dec}
+            "recompute_over_cached_median": median(ratios), "paper_decoder_training_step": dec,
+            "offline_finetune_step": ft}
     report("training", rows, data, started, args.quick)
 
 
