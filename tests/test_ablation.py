@@ -21,6 +21,16 @@ IMAGE = {"e:pooled": (1, 1280), "e:grid": (49, 112)}
 TEXT = {"t:tokens": (16, 384), "t:pooled": (1, 384)}
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """These models are tiny: on a shared 2-core machine, syncing two threads costs far more
+    than it saves (5x here under load), so this module runs torch on one."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _inputs(b=3):
     g = torch.Generator().manual_seed(1)
     before = {s: torch.randn(b, *shape, generator=g) for s, shape in IMAGE.items()}
@@ -94,13 +104,22 @@ def test_self_attention_checkpoint_round_trip(tmp_path):
     assert torch.equal(m(*inputs), loaded(*inputs))
 
 
-def test_spom_train_attention_self_trains_and_predicts(synthetic_dataset, tmp_path, capsys):
-    code = main(["train", "--data", str(synthetic_dataset), "--out", str(tmp_path / "run"), "--epochs", "2",
-                 "--attention", "self", "--cache", str(tmp_path / "cache")])
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory):
+    """A small dataset with narratives, and one feature cache for this module's runs."""
+    tmp = tmp_path_factory.mktemp("ablation")
+    data = write_synthetic(tmp / "data", counts=(("train", 12), ("valid", 4), ("test", 4)), narratives=True)
+    return data, tmp / "cache"
+
+
+def test_spom_train_attention_self_trains_and_predicts(small_data, tmp_path, capsys):
+    data, cache = small_data
+    code = main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "2",
+                 "--attention", "self", "--cache", str(cache)])
     assert code == 0, capsys.readouterr().err
     pred = spom.load(tmp_path / "run")
     assert pred.preset.decoder.attention == "self" and isinstance(pred.model.align, SelfAttentionStage)
-    eps = read_dataset(synthetic_dataset).split("test")
+    eps = read_dataset(data).split("test")
     probs = pred.predict_episodes(eps, progress=False)
     assert probs.shape == (len(eps),) and ((0 <= probs) & (probs <= 1)).all()
     assert len(set(probs.round(6))) > 1  # not one constant answer
@@ -121,11 +140,11 @@ def tiny_paper_preset():
                                train=dataclasses.replace(p.train, epochs=2, batch_size=4))
 
 
-def test_paper_shaped_decoder_with_sr_ar_nr_end_to_end(tmp_path, capsys, monkeypatch):
-    data = write_synthetic(tmp_path / "data", counts=(("train", 12), ("valid", 4), ("test", 4)), narratives=True)
+def test_paper_shaped_decoder_with_sr_ar_nr_end_to_end(small_data, tmp_path, capsys, monkeypatch):
+    data, cache = small_data
     monkeypatch.setitem(config.PRESETS, "paper-tiny", tiny_paper_preset)
     code = main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--preset", "paper-tiny",
-                 "--cache", str(tmp_path / "cache")])
+                 "--cache", str(cache)])
     out, err = capsys.readouterr()
     assert code == 0, err
     want = {"SR": ["efficientnet-lite0:grid"], "AR": ["efficientnet-lite0:pooled"], "NR": ["minilm-l6:pooled"],
