@@ -10,9 +10,16 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 
 from spom.data.layout import DatasetWriter, read_dataset
 from spom.model.config import offline_preset
+
+def pytest_configure(config):
+    # The test models are tiny: on a shared 2-core machine, syncing two torch threads costs far
+    # more than it saves (5x under load), so the suite runs torch on one.
+    torch.set_num_threads(1)
+
 
 TASKS = {"drawer-open": ["open the drawer", "pull the drawer open"],
          "drawer-close": ["close the drawer", "push the drawer shut"]}

@@ -21,16 +21,6 @@ IMAGE = {"e:pooled": (1, 1280), "e:grid": (49, 112)}
 TEXT = {"t:tokens": (16, 384), "t:pooled": (1, 384)}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These models are tiny: on a shared 2-core machine, syncing two threads costs far more
-    than it saves (5x here under load), so this module runs torch on one."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _inputs(b=3):
     g = torch.Generator().manual_seed(1)
     before = {s: torch.randn(b, *shape, generator=g) for s, shape in IMAGE.items()}

@@ -45,16 +45,6 @@ class MeanColour(Backbone):
 register("mean-colour")(MeanColour)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These models are tiny: on a shared 2-core machine, syncing two threads costs far more
-    than it saves (5x here under load), so this module runs torch on one."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def small_preset(sr=(f"{SMALL}:pooled", f"{SMALL}:grid")):
     p = tiny_preset(epochs=2)
     rep = RepresentationConfig(sr=list(sr), nr=[], grid_pool=2)
