@@ -168,7 +168,7 @@ def test_clip_resnet_pooled_and_layer3_grid_from_every_checkpoint_format(clip_rn
     # The pooled embedding is the attention pool of layer4(layer3 grid), not a copy of it.
     grid_map = out[0]["grid"].transpose(1, 2).reshape(3, 128, 4, 4)
     with torch.no_grad():
-        pooled = bb.model.visual.attnpool(bb.model.visual.layer4(grid_map))
+        pooled = bb.net.visual.attnpool(bb.net.visual.layer4(grid_map))
     assert torch.allclose(pooled, out[0]["pooled"][:, 0], atol=1e-5)
 
 

@@ -131,3 +131,39 @@ def test_backbones_that_cannot_be_unfrozen_give_one_line_errors(tmp_path, capsys
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and err == ["spom: error: --backbone-lr: only with --unfreeze (frozen backbones are not trained)"]
     assert not (tmp_path / "r2").exists() and not (tmp_path / "r3").exists()
+
+
+@pytest.mark.parametrize("family", ["hf-vit", "hf-dinov2", "clip-rn"])
+def test_paper_image_families_can_be_unfrozen(tmp_path, family):
+    """The paper's unfrozen table fine-tunes ViT, DINOv2 and CLIP: their backbones give the frozen
+    features through the same differentiable path, and gradients reach their weights."""
+    from tiny_models import make_dinov2, make_vit, sample_images, save_clip_resnet
+
+    made = {"hf-vit": make_vit, "hf-dinov2": make_dinov2,
+            "clip-rn": lambda f: save_clip_resnet(f)}[family](tmp_path / family)
+    bb = create_backbone(f"{family}:{made}")
+    assert bb.trainable
+    images = sample_images()
+    pixels = bb.preprocess(images)
+    frozen = bb.encode(images)
+    out = bb.forward_batch(pixels)
+    for name, t in frozen.items():
+        assert torch.allclose(out[name], t, atol=1e-5) and out[name].requires_grad
+    sum(t.sum() for t in out.values()).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in bb.net.parameters())
+
+
+def test_hf_vit_fine_tunes_through_spom_train(tmp_path):
+    from tiny_models import make_vit
+
+    vit = f"hf-vit:{make_vit(tmp_path / 'vit')}"
+    data = write_synthetic(tmp_path / "data", counts=(("train", 8), ("valid", 4)))
+    p = small_preset(sr=[f"{vit}:cls", f"{vit}:grid"])
+    p = dataclasses.replace(p, train=dataclasses.replace(p.train, unfreeze=[vit]))
+    train_run(read_dataset(data), tmp_path / "run", p, cache_dir=tmp_path / "c", log=lambda *_: None, progress=False)
+    state = load_file(str(tmp_path / "run/checkpoint/model.safetensors"))
+    tuned = {k: v for k, v in state.items() if k.startswith("nets.")}
+    pretrained = create_backbone(vit).net.state_dict()
+    assert len(tuned) == len(pretrained)
+    assert any(not torch.equal(v, pretrained[k.split(".", 2)[2]]) for k, v in tuned.items())
+    assert spom.load(tmp_path / "run").representations["fine_tuned"] == [vit]

@@ -286,10 +286,11 @@ def _rn101_source() -> str:
 
 class CLIPResNetImage(Backbone):
     kind = "image"
+    trainable = True  # --unfreeze: preprocess once, forward_batch with gradients
 
     def __init__(self, source: str, label: str | None = None):
-        self.model = load_clip_resnet(source, text=False)
-        cfg = self.model.cfg
+        self.net = load_clip_resnet(source, text=False)
+        cfg = self.net.cfg
         self.prep = clip_prep(cfg.image_resolution)
         self.id = f"clip-rn:{label or source}@{self.prep.tag()}"
         g = cfg.image_resolution // 16
@@ -297,7 +298,13 @@ class CLIPResNetImage(Backbone):
 
     @torch.no_grad()
     def encode(self, batch: list[np.ndarray]) -> dict[str, torch.Tensor]:
-        pooled, grid = self.model.encode_image(self.prep(batch))
+        return self.forward_batch(self.preprocess(batch))
+
+    def preprocess(self, batch: list[np.ndarray]) -> torch.Tensor:
+        return self.prep(batch)
+
+    def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
+        pooled, grid = self.net.encode_image(pixels)
         return {"pooled": pooled[:, None, :], "grid": grid.flatten(2).transpose(1, 2).contiguous()}
 
 

@@ -66,6 +66,7 @@ class _HFImage(Backbone):
     """One family: which model class, the processor defaults, and which outputs it gives."""
 
     kind = "image"
+    trainable = True  # --unfreeze: preprocess once, forward_batch with gradients
     prefix: str
     what: str
     model_type: str
@@ -83,7 +84,13 @@ class _HFImage(Backbone):
 
     @torch.no_grad()
     def encode(self, batch: list[np.ndarray]) -> dict[str, torch.Tensor]:
-        return self._forward(self.prep(batch))
+        return self.forward_batch(self.preprocess(batch))
+
+    def preprocess(self, batch: list[np.ndarray]) -> torch.Tensor:
+        return self.prep(batch)
+
+    def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self._forward(pixels)
 
 
 class _CLSAndPatches(_HFImage):
