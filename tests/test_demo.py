@@ -19,6 +19,9 @@ def test_demo_end_to_end(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert REPORT_KEYS <= set(report) and report["n"] == sum(report["confusion"].values()) > 0
     assert set(report["seeds"]) == {"contrastive", "after_only", "instruction_only"}
+    for c in report["comparisons"].values():  # paired over the same test episodes
+        assert c["n"] == report["n"] and 0 <= c["only_a_correct"] + c["only_b_correct"] <= c["n"]
+        assert 0 < c["p_value"] <= 1 and f"{c['only_a_correct']} test episodes right only for λ-Repformer" in text
     assert report["representations"]["SR"] and report["representations"]["AR"] == []
     pred = Predictor.load(out / "checkpoint")
     assert pred.config["dataset"]["root"] == str(out / "data")

@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 
 from spom.errors import SpomError
-from spom.metrics import auroc, classification_report, ece, format_mean_std, mean_std, write_report
+from spom.metrics import auroc, classification_report, ece, format_mean_std, mcnemar, mean_std, write_report
 
 REPORT_KEYS = {
     "n", "threshold", "accuracy", "balanced_accuracy", "precision", "recall", "f1", "auroc",
@@ -201,3 +201,15 @@ def test_import_does_not_load_matplotlib():
     code = "import sys, spom.metrics; print('matplotlib' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_mcnemar_counts_discordant_pairs_and_gives_the_exact_p_value():
+    a = [True] * 3 + [False] * 1 + [True] * 6  # 3 right only for a, 1 only for b, 6 both right
+    b = [False] * 3 + [True] * 1 + [True] * 6
+    r = mcnemar(a, b)
+    assert (r["n"], r["only_a_correct"], r["only_b_correct"]) == (10, 3, 1)
+    assert r["p_value"] == pytest.approx(2 * (1 + 4) / 16)  # 2 * P(X <= 1), X ~ Binomial(4, 1/2)
+    assert mcnemar(a, a)["p_value"] == 1.0  # no discordant pairs: no evidence either way
+    assert mcnemar([True] * 10, [False] * 10)["p_value"] == pytest.approx(2 / 2 ** 10)
+    with pytest.raises(SpomError, match="equal-length"):
+        mcnemar([True, False], [True])

@@ -43,6 +43,9 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
               f"swap accuracy {_fmt(entry.get('test_swap_accuracy'))}")
     main = summary["models"]["contrastive"]
     print(f"instruction-swap accuracy (λ-Repformer): {_fmt(main.get('test_swap_accuracy'))}")
+    for c in summary["comparisons"].values():
+        print(f"paired, over seeds: {c['only_a_correct']} test episodes right only for {c['a']}, "
+              f"{c['only_b_correct']} only for {c['b']} (exact McNemar p = {c['p_value']:.2g})")
 
     pred = Predictor.load(out / "checkpoint")
     test = ds.split("test")
@@ -57,6 +60,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
               "swap_accuracy": swap_accuracy(main["selected_test"]),
               "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "valid_accuracy")
                         if k in entry} for name, entry in summary["models"].items()},
+              "comparisons": summary["comparisons"],
               "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},
               "timing_s": {"data": round(t_data, 1), "total": round(time.time() - t0, 1)}}
     atomic_write_json(out / "report.json", report)

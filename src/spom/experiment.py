@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
+
 from spom.atomic import atomic_write_json
 from spom.checkpoint import copy_checkpoint, save_checkpoint
 from spom.data.layout import Dataset, fingerprint
@@ -13,7 +15,7 @@ from spom.errors import SpomError
 from spom.evaluate import episode_report, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
 from spom.features.table import Encoders, episode_features
-from spom.metrics import mean_std
+from spom.metrics import mcnemar, mean_std
 from spom.model.config import Preset
 from spom.finetune import check_unfreeze, cost_warning, representations
 from spom.train import fit, predict_logits, probs_from_logits
@@ -68,6 +70,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
     summary = {"preset": preset.name, "representations": representations(preset),
                "seeds": list(seeds), "models": {}}
+    correct = {}  # (variant, seed) -> per-test-episode correctness, for the paired comparisons
     for variant in variants:
         decoder = dataclasses.replace(preset.decoder, variant=variant)
         vpreset = dataclasses.replace(preset, decoder=decoder)
@@ -83,6 +86,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                 probs = probs_from_logits(predict_logits(model, tables["test"]), hist["temperature"])
                 run["test"] = episode_report(test_eps, probs, THRESHOLD)
                 run["_probs"] = probs
+                correct[variant, seed] = (probs >= THRESHOLD) == np.array([e.label for e in test_eps])
             ckpt = save_checkpoint(vdir / f"seed{seed}" / "checkpoint", model,
                                    dataclasses.replace(vpreset, train=tcfg),
                                    {**meta_base, "image_shapes": model.image_shapes, "text_shapes": model.text_shapes,
@@ -103,5 +107,18 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             entry["selected_test"] = best["test"]
             save_report(best["test"], vdir / "test_report.json", test_eps, best["_probs"])
         summary["models"][variant] = entry
+    if test_eps and "contrastive" in variants:
+        summary["comparisons"] = paired_comparisons(correct, variants, seeds)
     atomic_write_json(out / "train_report.json", summary)
     return summary
+
+
+def paired_comparisons(correct: dict, variants, seeds) -> dict:
+    """The λ-Repformer against each other variant on the same test episodes, pooled over seeds
+    (seed s against seed s): McNemar's discordant counts and exact p-value. A mean ± std gap
+    between models can be chance; this says how likely."""
+    def pooled(variant):
+        return np.concatenate([correct[variant, s] for s in seeds])
+
+    return {v: {"a": VARIANT_NAMES["contrastive"], "b": VARIANT_NAMES[v], **mcnemar(pooled("contrastive"), pooled(v))}
+            for v in variants if v != "contrastive"}

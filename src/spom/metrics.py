@@ -196,6 +196,20 @@ def mean_std(values) -> dict:
     return {"mean": float(arr.mean()), "std": std, "n": len(vals), "values": vals}
 
 
+def mcnemar(correct_a, correct_b) -> dict:
+    """Paired comparison of two models on the same samples: the discordant counts (a right and b
+    wrong, the reverse) and the exact two-sided McNemar p-value (binomial test on the discordant
+    pairs), the test that says whether a gap in accuracy is more than chance."""
+    a = np.asarray(correct_a, dtype=bool)
+    b = np.asarray(correct_b, dtype=bool)
+    if a.shape != b.shape or a.ndim != 1:
+        raise SpomError(f"mcnemar needs two equal-length 1-D arrays, got shapes {a.shape} and {b.shape}")
+    only_a, only_b = int(np.sum(a & ~b)), int(np.sum(~a & b))
+    n, k = only_a + only_b, min(only_a, only_b)
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
+    return {"n": len(a), "only_a_correct": only_a, "only_b_correct": only_b, "p_value": p}
+
+
 def format_mean_std(ms: dict, pct: bool = True) -> str:
     """'80.80 ± 0.86': as percentages with 2 decimals, or raw with 4 decimals when pct=False."""
     if pct:
