@@ -90,12 +90,13 @@ def test_card_written_with_build_options(built):
 @pytest.mark.parametrize("workers, sig", [(1, signal.SIGKILL), (2, signal.SIGINT)])
 def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, sig):
     out = tmp_path / "interrupted"
-    # One episode a work unit, so results arrive one by one (with the default unit of 8, the two
-    # workers' 4-episode batches can land within one poll and the build ends before the signal).
-    code = ("import spom.data.metaworld as mw\n"
-            "mw._UNIT = 1\n"
+    # Ctrl-C's handler restored first: a process started in the background by a non-interactive
+    # shell (as CI may run the suite) inherits SIGINT ignored, and would not stop at all.
+    code = ("import signal\n"
+            "from spom.data.metaworld import build_metaworld\n"
             "if __name__ == '__main__':\n"
-            f"    mw.build_metaworld({str(out)!r}, workers={workers}, **{ARGS!r})\n")
+            "    signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            f"    build_metaworld({str(out)!r}, workers={workers}, **{ARGS!r})\n")
     script = tmp_path / "build.py"
     script.write_text(code)
     # its own process group, so SIGINT reaches the workers too, as Ctrl-C in a terminal does
