@@ -15,10 +15,19 @@ import torch
 from spom.data.layout import DatasetWriter, read_dataset
 from spom.model.config import offline_preset
 
+
 def pytest_configure(config):
     # The test models are tiny: on a shared 2-core machine, syncing two torch threads costs far
     # more than it saves (5x under load), so the suite runs torch on one.
     torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True)
+def no_api_settings(monkeypatch):
+    """Tests set the API keys and servers they use: a developer's own must not leak in."""
+    for name in ("OPENAI_API_KEY", "OPENAI_BASE_URL", "OPENAI_EMBED_API_KEY", "OPENAI_EMBED_BASE_URL",
+                 "GEMINI_API_KEY", "GOOGLE_API_KEY", "GEMINI_BASE_URL"):
+        monkeypatch.delenv(name, raising=False)
 
 
 TASKS = {"drawer-open": ["open the drawer", "pull the drawer open"],

@@ -22,14 +22,6 @@ from spom.features.extract import encode_cached
 MODEL = "fake-embed"  # a model whose size is learned from the reply
 
 
-@pytest.fixture(autouse=True)
-def no_api_settings(monkeypatch):
-    """The tests set what they use: a developer's own keys and servers must not leak in."""
-    for name in ("OPENAI_API_KEY", "OPENAI_BASE_URL", "OPENAI_EMBED_API_KEY", "OPENAI_EMBED_BASE_URL",
-                 "GEMINI_API_KEY", "GOOGLE_API_KEY", "GEMINI_BASE_URL"):
-        monkeypatch.delenv(name, raising=False)
-
-
 @pytest.fixture
 def api(monkeypatch):
     with FakeAPI() as server:

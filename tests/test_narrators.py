@@ -19,14 +19,6 @@ from spom.features.narratives import NarrativeCache, narrate_images
 FAST = RetryPolicy(attempts=4, backoff_s=0.01, max_wait_s=2.0, timeout_s=5.0)
 
 
-@pytest.fixture(autouse=True)
-def no_api_settings(monkeypatch):
-    """The tests set what they use: a developer's own keys and servers must not leak in."""
-    for name in ("OPENAI_API_KEY", "OPENAI_BASE_URL", "OPENAI_EMBED_API_KEY", "OPENAI_EMBED_BASE_URL",
-                 "GEMINI_API_KEY", "GOOGLE_API_KEY", "GEMINI_BASE_URL"):
-        monkeypatch.delenv(name, raising=False)
-
-
 @pytest.fixture
 def api():
     with FakeAPI() as server:

@@ -24,13 +24,12 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from spom.encoders.imageprep import clip_prep
-from spom.encoders.registry import Backbone, register, register_prefix
+from spom.encoders.registry import Backbone, TrainableImageBackbone, register, register_prefix
 from spom.errors import SpomError
 
 RN101_HUB = "timm/resnet101_clip.openai"
@@ -284,9 +283,7 @@ def _rn101_source() -> str:
 
 # ---- backbones ---------------------------------------------------------------------------------
 
-class CLIPResNetImage(Backbone):
-    kind = "image"
-    trainable = True  # --unfreeze: preprocess once, forward_batch with gradients
+class CLIPResNetImage(TrainableImageBackbone):
 
     def __init__(self, source: str, label: str | None = None):
         self.net = load_clip_resnet(source, text=False)
@@ -295,13 +292,6 @@ class CLIPResNetImage(Backbone):
         self.id = f"clip-rn:{label or source}@{self.prep.tag()}"
         g = cfg.image_resolution // 16
         self.outputs = {"pooled": (1, cfg.embed_dim), "grid": (g * g, cfg.vision_width * 16)}
-
-    @torch.no_grad()
-    def encode(self, batch: list[np.ndarray]) -> dict[str, torch.Tensor]:
-        return self.forward_batch(self.preprocess(batch))
-
-    def preprocess(self, batch: list[np.ndarray]) -> torch.Tensor:
-        return self.prep(batch)
 
     def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
         pooled, grid = self.net.encode_image(pixels)

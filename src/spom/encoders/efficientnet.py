@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from spom.encoders.registry import Backbone, register
+from spom.encoders.registry import TrainableImageBackbone, register
 
 GRID_BLOCK = 10  # last block at stride 16 in Lite0 (14×14×112 at 224 input)
 
@@ -34,9 +34,7 @@ def preprocess(images: list[np.ndarray], size: int) -> torch.Tensor:
     return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
 
 
-class EfficientNetLite(Backbone):
-    kind = "image"
-    trainable = True
+class EfficientNetLite(TrainableImageBackbone):
 
     def __init__(self, variant: str = "efficientnet-lite0", size: int = 224):
         from efficientnet_lite_pytorch import EfficientNet
@@ -50,10 +48,6 @@ class EfficientNetLite(Backbone):
         grid_ch = net._blocks[GRID_BLOCK]._bn2.num_features
         g = size // 16
         self.outputs = {"pooled": (1, net._bn1.num_features), "grid": (g * g, grid_ch)}
-
-    @torch.no_grad()
-    def encode(self, batch: list[np.ndarray]) -> dict[str, torch.Tensor]:
-        return self.forward_batch(self.preprocess(batch))
 
     def preprocess(self, batch: list[np.ndarray]) -> torch.Tensor:
         return preprocess(batch, self.size)

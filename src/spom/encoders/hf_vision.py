@@ -14,11 +14,10 @@ the settings are part of the backbone id, so the feature cache never mixes two p
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from spom.encoders.imageprep import CLIP_MEAN, CLIP_STD, HALF, IMAGENET_MEAN, IMAGENET_STD, ImagePrep
-from spom.encoders.registry import Backbone, register, register_prefix
+from spom.encoders.registry import Backbone, TrainableImageBackbone, register, register_prefix
 from spom.errors import SpomError
 
 
@@ -62,11 +61,9 @@ def preprocessor_config(name_or_path: str) -> dict | None:
         return None
 
 
-class _HFImage(Backbone):
+class _HFImage(TrainableImageBackbone):
     """One family: which model class, the processor defaults, and which outputs it gives."""
 
-    kind = "image"
-    trainable = True  # --unfreeze: preprocess once, forward_batch with gradients
     prefix: str
     what: str
     model_type: str
@@ -81,13 +78,6 @@ class _HFImage(Backbone):
                                       self.int_size_is_square)
         self.id = f"{self.prefix}:{label or name_or_path}@{self.prep.tag()}"
         self.outputs = self._outputs(cfg)
-
-    @torch.no_grad()
-    def encode(self, batch: list[np.ndarray]) -> dict[str, torch.Tensor]:
-        return self.forward_batch(self.preprocess(batch))
-
-    def preprocess(self, batch: list[np.ndarray]) -> torch.Tensor:
-        return self.prep(batch)
 
     def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
         return self._forward(pixels)

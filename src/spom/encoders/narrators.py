@@ -103,26 +103,42 @@ def _reply_text(value, where: str) -> str:
     return value.strip()
 
 
-class OpenAIChatNarrator(Narrator):
+class _ApiNarrator(Narrator):
+    """A narrator behind an HTTP API: model, server, key, answer length and retry policy."""
+
     concurrent = True
-    DEFAULT_BASE = "https://api.openai.com/v1"
+    scheme: str
+    DEFAULT_BASE: str
+    KEY_ENVS: tuple[str, ...]
 
     def __init__(self, model: str, base_url: str | None = None, api_key_env: str | None = None,
                  max_tokens: int = 256, policy: RetryPolicy | None = None):
         self.model = model
-        self.base = api_base(base_url or os.environ.get("OPENAI_BASE_URL") or self.DEFAULT_BASE)
-        self.key_env = (api_key_env,) if api_key_env else ("OPENAI_API_KEY",)
+        self.base = self._base(base_url)
+        self.key_env = (api_key_env,) if api_key_env else self.KEY_ENVS
         self.max_tokens = max_tokens
         self.policy = policy or RetryPolicy()
         # Greedy (temperature 0) for repeatable narratives; beams are not offered by these APIs.
-        self.id = f"openai:{model}@t0-new{max_tokens}"
+        self.id = f"{self.scheme}:{model}@t0-new{max_tokens}"
+
+    def _base(self, base_url: str | None) -> str:
+        raise NotImplementedError
 
     def _key(self) -> str | None:
-        # Local servers (vLLM, Ollama, LM Studio) take no key; api.openai.com does.
+        # Local servers (vLLM, Ollama, LM Studio) take no key; the vendor's own server does.
         return api_key(self.key_env, self.base == self.DEFAULT_BASE, f"narrator {self.id}")
 
     def check(self) -> None:
         self._key()
+
+
+class OpenAIChatNarrator(_ApiNarrator):
+    scheme = "openai"
+    DEFAULT_BASE = "https://api.openai.com/v1"
+    KEY_ENVS = ("OPENAI_API_KEY",)
+
+    def _base(self, base_url):
+        return api_base(base_url or os.environ.get("OPENAI_BASE_URL") or self.DEFAULT_BASE)
 
     def describe(self, image, prompt: str) -> str:
         mime, data = _image_payload(image)
@@ -145,25 +161,14 @@ class OpenAIChatNarrator(Narrator):
         return _reply_text(content, "choices[0].message.content")
 
 
-class GeminiNarrator(Narrator):
-    concurrent = True
+class GeminiNarrator(_ApiNarrator):
+    scheme = "gemini"
     DEFAULT_BASE = "https://generativelanguage.googleapis.com"
+    KEY_ENVS = ("GEMINI_API_KEY", "GOOGLE_API_KEY")
 
-    def __init__(self, model: str, base_url: str | None = None, api_key_env: str | None = None,
-                 max_tokens: int = 256, policy: RetryPolicy | None = None):
-        self.model = model
+    def _base(self, base_url):
         base = (base_url or os.environ.get("GEMINI_BASE_URL") or self.DEFAULT_BASE).rstrip("/")
-        self.base = base.removesuffix("/v1beta")  # the API version is part of the path below
-        self.key_env = (api_key_env,) if api_key_env else ("GEMINI_API_KEY", "GOOGLE_API_KEY")
-        self.max_tokens = max_tokens
-        self.policy = policy or RetryPolicy()
-        self.id = f"gemini:{model}@t0-new{max_tokens}"
-
-    def _key(self) -> str | None:
-        return api_key(self.key_env, self.base == self.DEFAULT_BASE, f"narrator {self.id}")
-
-    def check(self) -> None:
-        self._key()
+        return base.removesuffix("/v1beta")  # the API version is part of the path below
 
     def describe(self, image, prompt: str) -> str:
         mime, data = _image_payload(image)

@@ -24,22 +24,31 @@ class Backbone:
     # output name → (tokens, dim); text outputs with tokens > 1 come with a "<name>_mask".
     outputs: dict[str, tuple[int, int]]
 
-    # Image backbones that can be fine-tuned end to end (finetune.py) set trainable and provide
-    # `net` (the nn.Module with the weights), `preprocess` and `forward_batch`, where
-    # encode(batch) == forward_batch(preprocess(batch)) without gradients.
-    trainable: bool = False
-    net: torch.nn.Module
+    trainable: bool = False  # see TrainableImageBackbone
 
     @torch.no_grad()
     def encode(self, batch: list) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
+
+class TrainableImageBackbone(Backbone):
+    """An image backbone that can also be fine-tuned end to end (finetune.py): `net` holds the
+    weights, `preprocess` is fixed (so computed once) and `forward_batch` is differentiable;
+    encode is the two without gradients."""
+
+    kind = "image"
+    trainable = True
+    net: torch.nn.Module
+    prep: Callable[[list], torch.Tensor]  # RGB uint8 arrays → the pixel tensor forward_batch takes
+
+    @torch.no_grad()
+    def encode(self, batch: list) -> dict[str, torch.Tensor]:
+        return self.forward_batch(self.preprocess(batch))
+
     def preprocess(self, batch: list) -> torch.Tensor:
-        """RGB uint8 arrays → the pixel tensor forward_batch takes (fixed, so computed once)."""
-        raise NotImplementedError
+        return self.prep(batch)
 
     def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The outputs of encode, differentiable with respect to `net`."""
         raise NotImplementedError
 
 
