@@ -70,7 +70,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
     summary = {"preset": preset.name, "representations": representations(preset),
                "seeds": list(seeds), "models": {}}
-    correct = {}  # (variant, seed) -> per-test-episode correctness, for the paired comparisons
+    test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
     for variant in variants:
         decoder = dataclasses.replace(preset.decoder, variant=variant)
         vpreset = dataclasses.replace(preset, decoder=decoder)
@@ -85,40 +85,41 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             if test_eps:
                 probs = probs_from_logits(predict_logits(model, tables["test"]), hist["temperature"])
                 run["test"] = episode_report(test_eps, probs, THRESHOLD)
-                run["_probs"] = probs
-                correct[variant, seed] = (probs >= THRESHOLD) == np.array([e.label for e in test_eps])
+                test_probs[variant, seed] = probs
             ckpt = save_checkpoint(vdir / f"seed{seed}" / "checkpoint", model,
                                    dataclasses.replace(vpreset, train=tcfg),
                                    {**meta_base, "image_shapes": model.image_shapes, "text_shapes": model.text_shapes,
                                     "temperature": hist["temperature"], "history": hist["history"],
-                                    "metrics": {k: v for k, v in run.items() if not k.startswith("_")}})
+                                    "metrics": dict(run)})
             run["checkpoint"] = str(ckpt)
             runs.append(run)
         best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
         copy_checkpoint(best["checkpoint"], vdir / "checkpoint")
         entry = {"name": VARIANT_NAMES[variant], "selected_seed": best["seed"],
                  "valid_accuracy": mean_std([r["valid_accuracy"] for r in runs]),
-                 "runs": [{k: v for k, v in r.items() if k not in ("test", "_probs")} for r in runs]}
+                 "runs": [{k: v for k, v in r.items() if k != "test"} for r in runs]}
         if test_eps:
             entry["test_accuracy"] = mean_std([r["test"]["accuracy"] for r in runs])
             swaps = [swap_accuracy(r["test"]) for r in runs]
             if None not in swaps:
                 entry["test_swap_accuracy"] = mean_std(swaps)
             entry["selected_test"] = best["test"]
-            save_report(best["test"], vdir / "test_report.json", test_eps, best["_probs"])
+            save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
         summary["models"][variant] = entry
     if test_eps and "contrastive" in variants:
-        summary["comparisons"] = paired_comparisons(correct, variants, seeds)
+        summary["comparisons"] = paired_comparisons(test_probs, [e.label for e in test_eps], variants, seeds)
     atomic_write_json(out / "train_report.json", summary)
     return summary
 
 
-def paired_comparisons(correct: dict, variants, seeds) -> dict:
+def paired_comparisons(test_probs: dict, labels, variants, seeds) -> dict:
     """The λ-Repformer against each other variant on the same test episodes, pooled over seeds
     (seed s against seed s): McNemar's discordant counts and exact p-value. A mean ± std gap
     between models can be chance; this says how likely."""
-    def pooled(variant):
-        return np.concatenate([correct[variant, s] for s in seeds])
+    labels = np.asarray(labels, dtype=bool)
+
+    def pooled(variant):  # right or wrong on each test episode, seed after seed
+        return np.concatenate([(test_probs[variant, s] >= THRESHOLD) == labels for s in seeds])
 
     return {v: {"a": VARIANT_NAMES["contrastive"], "b": VARIANT_NAMES[v], **mcnemar(pooled("contrastive"), pooled(v))}
             for v in variants if v != "contrastive"}
