@@ -197,10 +197,10 @@ def test_mean_std_rejects_bad_values(values):
         mean_std(values)
 
 
-def test_import_does_not_load_matplotlib():
-    code = "import sys, spom.metrics; print('matplotlib' in sys.modules)"
+def test_import_does_not_load_matplotlib_or_scipy():
+    code = "import sys, spom.metrics; print('matplotlib' in sys.modules, 'scipy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    assert out.stdout.strip() == "False False"
 
 
 def test_mcnemar_counts_discordant_pairs_and_gives_the_exact_p_value():
@@ -213,3 +213,104 @@ def test_mcnemar_counts_discordant_pairs_and_gives_the_exact_p_value():
     assert mcnemar([True] * 10, [False] * 10)["p_value"] == pytest.approx(2 / 2 ** 10)
     with pytest.raises(SpomError, match="equal-length"):
         mcnemar([True, False], [True])
+
+
+def _exact_mcnemar_p(b: int, c: int) -> float:
+    """The former implementation's value, exactly: 2 * sum_{i<=min(b,c)} C(n, i) / 2^n capped at 1,
+    in integers (binomial coefficients by the recurrence C(n, i+1) = C(n, i) (n-i) / (i+1))."""
+    n, k = b + c, min(b, c)
+    if n == 0:
+        return 1.0
+    total, term = 0, 1
+    for i in range(k + 1):
+        total += term
+        term = term * (n - i) // (i + 1)
+    return min(1.0, 2 * total / 2 ** n)
+
+
+@pytest.mark.parametrize("b, c", [(0, 0), (0, 1), (1, 0), (2, 2), (3, 1), (1, 7), (0, 12), (20, 15),
+                                  (15, 20), (60, 90), (480, 520), (1000, 1100), (4900, 5100),
+                                  (5000, 5000), (0, 10000)])
+def test_mcnemar_p_value_matches_the_exact_binomial_sum(b, c):
+    a = [True] * b + [False] * c + [True] * 5 + [False] * 2  # 5 both right, 2 both wrong
+    other = [False] * b + [True] * c + [True] * 5 + [False] * 2
+    r = mcnemar(a, other)
+    assert set(r) == {"n", "only_a_correct", "only_b_correct", "p_value"}
+    assert (r["n"], r["only_a_correct"], r["only_b_correct"]) == (b + c + 7, b, c)
+    assert type(r["p_value"]) is float
+    assert r["p_value"] == pytest.approx(_exact_mcnemar_p(b, c), rel=1e-9, abs=1e-300)
+
+
+def test_mcnemar_small_cases_by_hand():
+    # n = 5 discordant, 1 vs 4: 2 * (C(5,0) + C(5,1)) / 2^5 = 12/32.
+    assert mcnemar([True] + [False] * 4, [False] + [True] * 4)["p_value"] == pytest.approx(12 / 32)
+    # n = 6, 0 vs 6: 2 / 64.
+    assert mcnemar([False] * 6, [True] * 6)["p_value"] == pytest.approx(2 / 64)
+    # n = 7, 3 vs 4: 2 * (1 + 7 + 21 + 35) / 128 = 1, capped.
+    assert mcnemar([True] * 3 + [False] * 4, [False] * 3 + [True] * 4)["p_value"] == 1.0
+    # n = 1: 2 * 1/2 = 1.
+    assert mcnemar([True], [False])["p_value"] == 1.0
+
+
+def _random_scores(seed, n=400, decimals=None):
+    rng = np.random.default_rng(seed)
+    labels = rng.random(n) < 0.6
+    probs = np.clip(rng.random(n) * 0.7 + labels * 0.25, 0, 1)
+    return labels, (np.round(probs, decimals) if decimals is not None else probs)
+
+
+@pytest.mark.parametrize("seed, decimals", [(0, None), (1, 1), (2, 2), (3, 0)])
+def test_auroc_matches_sklearn(seed, decimals):
+    metrics = pytest.importorskip("sklearn.metrics")
+    labels, probs = _random_scores(seed, decimals=decimals)  # rounding makes ties
+    assert auroc(labels, probs) == pytest.approx(metrics.roc_auc_score(labels, probs), rel=1e-12)
+
+
+def _confidence_ece_by_numpy(labels, probs, threshold, n_bins):
+    """The standard equal-width-bin ECE over the *predicted class's* confidence (spom's
+    definition; Guo et al. 2017), bins (lo, hi] with 0 in the first."""
+    labels, probs = np.asarray(labels, bool), np.asarray(probs, float)
+    pred = probs >= threshold
+    conf = np.where(pred, probs, 1 - probs)
+    correct = pred == labels
+    which = np.clip(np.ceil(conf * n_bins).astype(int) - 1, 0, n_bins - 1)
+    total = 0.0
+    for i in range(n_bins):
+        m = which == i
+        if m.any():
+            total += abs(correct[m].mean() - conf[m].mean()) * m.mean()
+    return total
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ece_matches_the_standard_confidence_ece(seed):
+    labels, probs = _random_scores(seed)
+    for n_bins in (5, 10, 15):
+        assert ece(labels, probs, 0.5, n_bins) == pytest.approx(
+            _confidence_ece_by_numpy(labels, probs, 0.5, n_bins), rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_reliability_bins_match_sklearn_calibration_curve(seed):
+    """sklearn's calibration_curve bins P(y = 1) itself, not the predicted class's confidence. Like
+    with like: give it y = 'prediction correct' and prob = the predicted class's confidence, which
+    is what spom's reliability diagram and ECE bin (at threshold 0.5 the confidence is >= 0.5, so
+    only the upper half of the bins is used)."""
+    calibration = pytest.importorskip("sklearn.calibration")
+    from spom.metrics import reliability_bins
+
+    labels, probs = _random_scores(seed)
+    pred = probs >= 0.5
+    conf = np.where(pred, probs, 1 - probs)
+    correct = pred == labels
+    prob_true, prob_pred = calibration.calibration_curve(correct, conf, n_bins=10, strategy="uniform")
+    bins = [b for b in reliability_bins(labels, probs, 0.5, 10) if b["count"]]
+    # No confidence falls exactly on an inner edge here, where sklearn's bins are [lo, hi).
+    edges = np.linspace(0, 1, 11)[1:-1]
+    assert not np.isclose(conf[:, None], edges[None, :]).any()
+    assert [b["accuracy"] for b in bins] == pytest.approx(list(prob_true), rel=1e-12)
+    assert [b["confidence"] for b in bins] == pytest.approx(list(prob_pred), rel=1e-12)
+    # The ECE is these bins' gaps weighted by their share of the samples.
+    counts = np.array([b["count"] for b in bins])
+    expected = float(np.sum(np.abs(prob_true - prob_pred) * counts / counts.sum()))
+    assert ece(labels, probs, 0.5, 10) == pytest.approx(expected, rel=1e-12)

@@ -1,4 +1,4 @@
-"""Evaluation metrics for success prediction, written with numpy only.
+"""Evaluation metrics for success prediction, written with numpy (scipy for the exact McNemar test).
 
 Positive class = success. A sample is predicted successful when P(success) >= threshold.
 
@@ -199,14 +199,23 @@ def mean_std(values) -> dict:
 def mcnemar(correct_a, correct_b) -> dict:
     """Paired comparison of two models on the same samples: the discordant counts (a right and b
     wrong, the reverse) and the exact two-sided McNemar p-value (binomial test on the discordant
-    pairs), the test that says whether a gap in accuracy is more than chance."""
+    pairs), the test that says whether a gap in accuracy is more than chance.
+
+    The p-value is scipy's exact binomial test, `binomtest(only_a, n_discordant, 0.5)`: at p = 1/2
+    it equals 2 * P(X <= min(only_a, only_b)) capped at 1, and 1.0 when no pair is discordant.
+    """
     a = np.asarray(correct_a, dtype=bool)
     b = np.asarray(correct_b, dtype=bool)
     if a.shape != b.shape or a.ndim != 1:
         raise SpomError(f"mcnemar needs two equal-length 1-D arrays, got shapes {a.shape} and {b.shape}")
     only_a, only_b = int(np.sum(a & ~b)), int(np.sum(~a & b))
-    n, k = only_a + only_b, min(only_a, only_b)
-    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
+    n = only_a + only_b
+    if n:
+        from scipy.stats import binomtest  # here, so that importing spom.metrics stays cheap
+
+        p = min(1.0, float(binomtest(only_a, n, 0.5).pvalue))
+    else:
+        p = 1.0
     return {"n": len(a), "only_a_correct": only_a, "only_b_correct": only_b, "p_value": p}
 
 
