@@ -42,13 +42,13 @@ def cold_child(run_dir: str, before: str, after: str) -> None:
 def end_to_end(tmp: Path, quick: bool) -> tuple[list, dict]:
     from spom.data.layout import read_dataset
     from spom.experiment import train_run
-    from spom.model.config import offline_preset
+    from spom.presets import get_preset
     import spom
 
     many_n = 8 if quick else 32
     counts = {"train": 8, "valid": 4} if quick else {"train": 32, "valid": 16}
     ds = read_dataset(synthetic_dataset(tmp / "data", counts))
-    p = offline_preset()
+    p = get_preset("offline")
     preset = dataclasses.replace(p, train=dataclasses.replace(p.train, epochs=1))
     train_run(ds, tmp / "run", preset, cache_dir=tmp / "cache", progress=False, log=lambda *_: None)
     eps = ds.all_episodes()
@@ -89,20 +89,20 @@ def decoder_alone(quick: bool) -> tuple[list, dict]:
     import torch
 
     from spom.data.images import load_rgb
-    from spom.features.table import Encoders, build_features
-    from spom.model.config import offline_preset, paper_offline_preset
     from spom.model.repformer import LambdaRepformer
-    from spom.train import shapes
+    from spom.presets import get_preset
+    from spom.representation.assemble import build_features
+    from spom.representation.pool import BackbonePool
 
     big = 2 if quick else 32
     img = np.zeros((224, 224, 3), np.uint8)
     rows, data = [], {}
-    for preset in (offline_preset(), paper_offline_preset()):  # paper decoder, offline backbones
+    for preset in (get_preset("offline"), get_preset("paper-offline")):  # paper decoder, offline backbones
         rep = preset.representation.without_nr()
         # The real shapes, from the real feature path on one sample.
-        image_shapes, text_shapes = shapes(build_features(Encoders(rep), ["open the drawer"],
-                                                          [load_rgb(img)], [img], progress=False))
-        model = LambdaRepformer(preset.decoder, image_shapes, text_shapes).eval()
+        layout = build_features(BackbonePool(rep), ["open the drawer"], [load_rgb(img)], [img], progress=False).layout
+        image_shapes, text_shapes = layout.image_shapes(), layout.text_shapes()
+        model = LambdaRepformer(preset.decoder, layout).eval()
         params = sum(p.numel() for p in model.parameters())
         n_lang = sum(t for t, _ in text_shapes.values())
 

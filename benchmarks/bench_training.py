@@ -30,12 +30,14 @@ from _common import median, parse_args, report, synthetic_dataset, timed
 from spom.data.layout import read_dataset
 from spom.experiment import resolve_representation
 from spom.features.cache import FeatureCache
-from spom.features.table import Encoders, episode_features
-from spom.model.config import offline_preset, paper_preset
 from spom.model.repformer import LambdaRepformer
+from spom.presets import get_preset
+from spom.representation import TokenLayout
+from spom.representation.assemble import episode_features
+from spom.representation.pool import BackbonePool
 from spom.train import fit, make_optimizer
 
-# The paper's λ-representation (DESIGN.md §1): source → (tokens, width).
+# The paper's λ-representation (docs/paper.md): source → (tokens, width).
 PAPER_IMAGE = {"vit:cls": (1, 768), "dinov2:cls": (1, 1024), "clip:grid": (196, 1024), "clip:pooled": (1, 512),
                "nr:text-embedding-3-large": (1, 3072), "nr:bert:pooler": (1, 768)}
 PAPER_TEXT = {"clip:text": (1, 512), "text-embedding-ada-002": (1, 1536), "bert:pooler": (1, 768)}
@@ -46,21 +48,27 @@ def finetune_steps(batch: int, rounds: int) -> dict:
     import torch
     import torch.nn.functional as F
 
-    from spom.encoders.registry import create_backbone
-    from spom.features.table import PIXELS
-    from spom.finetune import FineTuned, decoder_shapes
+    from spom.representation.layout import pixel_key, pooled_tokens
 
-    preset, name, g = offline_preset(), "efficientnet-lite0", torch.Generator().manual_seed(0)
+    preset, name, g = get_preset("offline"), "efficientnet-lite0", torch.Generator().manual_seed(0)
     rep = preset.representation.without_nr()
-    bb = create_backbone(name)
-    text = {"minilm-l6:tokens": (16, 384), "minilm-l6:pooled": (1, 384)}
-    image = decoder_shapes({PIXELS + name: (3, bb.size, bb.size)}, rep, {name: bb})
+    bb = BackbonePool(rep).get(name)
+
+    def shape_of(slot, source):
+        if slot == "language":
+            return {"minilm-l6:tokens": (16, 384), "minilm-l6:pooled": (1, 384)}[source]
+        tokens, dim = bb.outputs[source.rpartition(":")[2]]
+        return pooled_tokens(tokens, source.rpartition(":")[2], rep.grid_pool), dim
+
+    frozen_layout = TokenLayout.build(rep, shape_of)
+    tuned_layout = TokenLayout.build(rep, shape_of, [name])
+    image, text = frozen_layout.image_shapes(), frozen_layout.text_shapes()
     texts = {s: torch.randn(batch, *shape, generator=g) for s, shape in text.items()}
     mask, y = torch.ones(batch, 17, dtype=torch.bool), torch.arange(batch) % 2
     feats = [{s: torch.randn(batch, *shape, generator=g) for s, shape in image.items()} for _ in range(2)]
-    pixels = [{PIXELS + name: torch.rand(batch, 3, bb.size, bb.size, generator=g) * 2 - 1} for _ in range(2)]
-    frozen = LambdaRepformer(preset.decoder, image, text)
-    tuned = FineTuned(LambdaRepformer(preset.decoder, image, text), rep, {name: bb})
+    pixels = [{pixel_key(name): torch.rand(batch, 3, bb.size, bb.size, generator=g) * 2 - 1} for _ in range(2)]
+    frozen = LambdaRepformer(preset.decoder, frozen_layout)
+    tuned = LambdaRepformer(preset.decoder, tuned_layout, {name: bb})
     cfg = dataclasses.replace(preset.train, unfreeze=[name])
     steps = {}
     for label, model, inputs in (("frozen", frozen, feats), ("unfrozen", tuned, pixels)):
@@ -86,13 +94,14 @@ def decoder_steps(batch: int, rounds: int) -> dict:
     import torch
     import torch.nn.functional as F
 
-    preset, g = paper_preset(), torch.Generator().manual_seed(0)
+    preset, g = get_preset("paper"), torch.Generator().manual_seed(0)
     inputs = [{s: torch.randn(batch, *shape, generator=g) for s, shape in PAPER_IMAGE.items()} for _ in range(2)]
     texts = {s: torch.randn(batch, *shape, generator=g) for s, shape in PAPER_TEXT.items()}
     mask, y = torch.ones(batch, len(PAPER_TEXT), dtype=torch.bool), torch.arange(batch) % 2
     steps, params = {}, {}
     for attention in ("cross", "self"):
-        model = LambdaRepformer(dataclasses.replace(preset.decoder, attention=attention), PAPER_IMAGE, PAPER_TEXT)
+        model = LambdaRepformer(dataclasses.replace(preset.decoder, attention=attention),
+                                TokenLayout.from_shapes(PAPER_IMAGE, PAPER_TEXT))
         opt = make_optimizer(model.train(), preset.train)
 
         def step(model=model, opt=opt):
@@ -117,9 +126,9 @@ def main():
     counts, rounds = ({"train": 12, "valid": 4}, 1) if args.quick else ({"train": 200, "valid": 50}, 3)
     with tempfile.TemporaryDirectory(prefix="spom-bench-training-") as tmp:
         ds = read_dataset(synthetic_dataset(Path(tmp) / "data", counts))
-        preset = resolve_representation(offline_preset(), ds)  # no narratives here: SR + language
+        preset = resolve_representation(get_preset("offline"), ds)  # no narratives here: SR + language
         train_cfg = dataclasses.replace(preset.train, epochs=1)
-        encoders = Encoders(preset.representation)
+        encoders = BackbonePool(preset.representation)
         encoders.ids()  # load the backbones outside the timings
         train_eps, tasks = ds.split("train"), [e.task for e in ds.split("train")]
         cache = FeatureCache(Path(tmp) / "cache")

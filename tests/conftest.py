@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from spom.data.layout import DatasetWriter, read_dataset
-from spom.model.config import offline_preset
+from spom.presets import get_preset
 
 
 def pytest_configure(config):
@@ -69,7 +69,7 @@ def synthetic_dataset(tmp_path_factory):
 
 
 def tiny_preset(epochs: int = 3):
-    p = offline_preset()
+    p = get_preset("offline")
     return dataclasses.replace(
         p, decoder=dataclasses.replace(p.decoder, d_model=32, n_heads=2, ff=64),
         train=dataclasses.replace(p.train, epochs=epochs, batch_size=8))
@@ -85,3 +85,13 @@ def trained_run(synthetic_dataset, tmp_path_factory):
     train_run(read_dataset(synthetic_dataset), out, tiny_preset(), seeds=(0, 1), cache_dir=cache,
               progress=False, log=lambda *_: None)
     return out
+
+
+def preset_file(folder, preset) -> str:
+    """A preset written as the TOML file a user would pass to --preset."""
+    from pathlib import Path
+
+    path = Path(folder) / f"{preset.name}.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(preset.to_toml())
+    return str(path)

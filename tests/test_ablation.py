@@ -7,14 +7,13 @@ import pytest
 import torch
 
 import spom
-from conftest import write_synthetic
-from spom.checkpoint import load_checkpoint, save_checkpoint
+from conftest import preset_file, write_synthetic
 from spom.cli import main
 from spom.data.layout import read_dataset
-from spom.encoders.representation import RepresentationConfig
+from spom.representation import RepresentationConfig
 from spom.errors import SpomError
-from spom.model import config
-from spom.model.config import offline_preset, paper_preset
+from spom.presets import get_preset
+from spom.representation import TokenLayout
 from spom.model.repformer import LambdaRepformer, SelfAttentionStage, self_attention_layers
 
 IMAGE = {"e:pooled": (1, 1280), "e:grid": (49, 112)}
@@ -38,10 +37,10 @@ def _self(cfg):
 @pytest.mark.parametrize("variant", ["contrastive", "after_only", "instruction_only"])
 @pytest.mark.parametrize("explicit_difference", [False, True])
 def test_self_attention_shapes_and_padding_invariance(variant, explicit_difference):
-    cfg = dataclasses.replace(_self(offline_preset().decoder), variant=variant,
+    cfg = dataclasses.replace(_self(get_preset("offline").decoder), variant=variant,
                               explicit_difference=explicit_difference)
     torch.manual_seed(0)
-    m = LambdaRepformer(cfg, IMAGE, TEXT).eval()
+    m = LambdaRepformer(cfg, TokenLayout.from_shapes(IMAGE, TEXT)).eval()
     assert isinstance(m.align, SelfAttentionStage)
     before, after, texts, mask = _inputs()
     out = m(before, after, texts, mask)
@@ -57,7 +56,7 @@ def test_self_attention_shapes_and_padding_invariance(variant, explicit_differen
 
 
 def test_stage_output_is_the_tgt_positions_of_one_self_attention_stack():
-    cfg = _self(dataclasses.replace(offline_preset().decoder, dropout=0.0))
+    cfg = _self(dataclasses.replace(get_preset("offline").decoder, dropout=0.0))
     stage = SelfAttentionStage(cfg).eval()
     src, tgt = torch.randn(2, 4, cfg.d_model), torch.randn(2, 6, cfg.d_model)
     src_pad = torch.tensor([[False, False, True, True], [False, True, True, True]])
@@ -71,25 +70,25 @@ def test_stage_output_is_the_tgt_positions_of_one_self_attention_stack():
 
 
 def test_parameter_count_matches_cross_attention_at_paper_shape():
-    shrunk = dataclasses.replace(paper_preset().decoder, d_model=64, ff=256)  # 4+4 layers, 8 heads
-    for cfg in (shrunk, paper_preset().decoder):
-        counts = [sum(p.numel() for p in LambdaRepformer(dataclasses.replace(cfg, attention=a), IMAGE, TEXT)
+    shrunk = dataclasses.replace(get_preset("paper").decoder, d_model=64, ff=256)  # 4+4 layers, 8 heads
+    for cfg in (shrunk, get_preset("paper").decoder):
+        counts = [sum(p.numel() for p in LambdaRepformer(dataclasses.replace(cfg, attention=a), TokenLayout.from_shapes(IMAGE, TEXT))
                       .parameters()) for a in ("cross", "self")]
         assert abs(counts[1] / counts[0] - 1) < 0.05, counts
-    assert self_attention_layers(paper_preset().decoder) == 9  # 4 + 4, plus the cross-attention budget
-    with pytest.raises(SpomError, match="unknown decoder attention 'both'"):
-        LambdaRepformer(dataclasses.replace(shrunk, attention="both"), IMAGE, TEXT)
+    assert self_attention_layers(get_preset("paper").decoder) == 9  # 4 + 4, plus the cross-attention budget
+    with pytest.raises(SpomError, match="field 'decoder.attention' must be one of cross, self"):
+        dataclasses.replace(shrunk, attention="both")
 
 
 def test_self_attention_checkpoint_round_trip(tmp_path):
-    p = offline_preset()
+    p = get_preset("offline")
     p = dataclasses.replace(p, decoder=_self(p.decoder))
     torch.manual_seed(0)
-    m = LambdaRepformer(p.decoder, IMAGE, TEXT).eval()
-    save_checkpoint(tmp_path / "ck", m, p, {"image_shapes": IMAGE, "text_shapes": TEXT, "backbones": {}})
+    m = LambdaRepformer(p.decoder, TokenLayout.from_shapes(IMAGE, TEXT)).eval()
+    m.save_pretrained(tmp_path / "ck", p.to_dict(), {"backbones": {}})
     assert json.loads((tmp_path / "ck/config.json").read_text())["preset"]["decoder"]["attention"] == "self"
-    loaded, preset, _ = load_checkpoint(tmp_path / "ck")
-    assert preset.decoder.attention == "self" and isinstance(loaded.contrast, SelfAttentionStage)
+    loaded = LambdaRepformer.from_pretrained(tmp_path / "ck")
+    assert loaded.cfg.attention == "self" and isinstance(loaded.contrast, SelfAttentionStage)
     inputs = _inputs()
     assert torch.equal(m(*inputs), loaded(*inputs))
 
@@ -121,7 +120,7 @@ def tiny_paper_preset():
     """The paper preset's decoder shape (4+4 layers, 8 heads, post-LN, dropout 0.4, Adam with
     coupled L2) at d 32 / FF 64, with SR, AR and NR all present on offline backbones (the grid
     pooled to 7×7 so that it runs in seconds)."""
-    p = paper_preset()
+    p = get_preset("paper")
     rep = RepresentationConfig(sr=["efficientnet-lite0:grid"], ar=["efficientnet-lite0:pooled"],  # AR stand-in
                                nr=["minilm-l6:pooled"], language=["minilm-l6:tokens", "minilm-l6:pooled"],
                                grid_pool=2)
@@ -130,11 +129,10 @@ def tiny_paper_preset():
                                train=dataclasses.replace(p.train, epochs=2, batch_size=4))
 
 
-def test_paper_shaped_decoder_with_sr_ar_nr_end_to_end(small_data, tmp_path, capsys, monkeypatch):
+def test_paper_shaped_decoder_with_sr_ar_nr_end_to_end(small_data, tmp_path, capsys):
     data, cache = small_data
-    monkeypatch.setitem(config.PRESETS, "paper-tiny", tiny_paper_preset)
-    code = main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--preset", "paper-tiny",
-                 "--cache", str(cache)])
+    code = main(["train", "--data", str(data), "--out", str(tmp_path / "run"),
+                 "--preset", preset_file(tmp_path, tiny_paper_preset()), "--cache", str(cache)])
     out, err = capsys.readouterr()
     assert code == 0, err
     want = {"SR": ["efficientnet-lite0:grid"], "AR": ["efficientnet-lite0:pooled"], "NR": ["minilm-l6:pooled"],
@@ -143,8 +141,10 @@ def test_paper_shaped_decoder_with_sr_ar_nr_end_to_end(small_data, tmp_path, cap
     cfg = json.loads((tmp_path / "run/checkpoint/config.json").read_text())
     d = cfg["preset"]["decoder"]
     assert (d["enc_layers"], d["dec_layers"], d["n_heads"], d["attention"]) == (4, 4, 8, "cross")
-    assert cfg["image_shapes"] == {"efficientnet-lite0:grid": [49, 112], "efficientnet-lite0:pooled": [1, 1280],
-                                   "nr:minilm-l6:pooled": [1, 384]}
+    # the token layout, in the documented order [SR, AR, NR]
+    assert [(s["slot"], s["source"], s["tokens"], s["dim"]) for s in cfg["layout"]["image"]] == [
+        ("sr", "efficientnet-lite0:grid", 49, 112), ("ar", "efficientnet-lite0:pooled", 1, 1280),
+        ("nr", "minilm-l6:pooled", 1, 384)]
     assert len(cfg["history"]) == 2
     ep = read_dataset(data).split("test")[1]
     code = main(["predict", "--checkpoint", str(tmp_path / "run"), "--instruction", ep.instruction,

@@ -99,8 +99,8 @@ socket.create_connection = refuse
 import spom, spom.cli
 from spom.encoders import create_backbone
 from spom.encoders.narrators import create_narrator
-from spom.features.table import Encoders
-from spom.encoders.representation import RepresentationConfig
+from spom.representation.pool import BackbonePool as Encoders
+from spom.representation import RepresentationConfig
 bb = create_backbone("openai-embed:text-embedding-3-large")
 rep = RepresentationConfig(sr=[], nr=["openai-embed:text-embedding-3-large:pooled"], language=[],
                            narrator="openai:gpt-4o")
@@ -113,20 +113,18 @@ print("ok")
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
 
 
-def _api_preset(narrator=None):
-    from conftest import tiny_preset
+def _api_preset(folder, name, narrator=None) -> str:
+    from conftest import preset_file, tiny_preset
 
     p = tiny_preset(epochs=1)
     rep = dataclasses.replace(p.representation, nr=[f"openai-embed:{MODEL}:pooled"], narrator=narrator)
-    return dataclasses.replace(p, name="api-nr", representation=rep)
+    return preset_file(folder, dataclasses.replace(p, name=name, representation=rep))
 
 
 def test_narrate_then_train_then_eval_with_nothing_left_to_ask(tmp_path, capsys, monkeypatch):
     import spom
     from conftest import write_synthetic
-    from spom.model import config
 
-    monkeypatch.setitem(config.PRESETS, "api-nr", _api_preset)
     data = write_synthetic(tmp_path / "data", counts=(("train", 12), ("valid", 6), ("test", 4)))
     ep = read_dataset(data).split("train")[1]  # a success: its after image differs
     cache = tmp_path / "cache"
@@ -156,7 +154,7 @@ def test_narrate_then_train_then_eval_with_nothing_left_to_ask(tmp_path, capsys,
                      "--cache", str(cache)]) == 0
         assert "narrated 0, cached 35, failed 1" in capsys.readouterr().out and len(api.requests) == 36
 
-        code = main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--preset", "api-nr",
+        code = main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--preset", _api_preset(tmp_path, "api-nr"),
                      "--cache", str(cache)])
         out, err = capsys.readouterr()
         assert code == 0, err
@@ -168,9 +166,8 @@ def test_narrate_then_train_then_eval_with_nothing_left_to_ask(tmp_path, capsys,
 
         # The same narrator configured in the representation: it finds every narrative in the
         # cache `spom narrate` filled, and at predict time narrates the images it is given.
-        monkeypatch.setitem(config.PRESETS, "api-narrator", lambda: _api_preset(narrator="openai:fake-vlm"))
         n = len(api.requests)
-        code = main(["train", "--data", str(data), "--out", str(tmp_path / "run-n"), "--preset", "api-narrator",
+        code = main(["train", "--data", str(data), "--out", str(tmp_path / "run-n"), "--preset", _api_preset(tmp_path, "api-narrator", narrator="openai:fake-vlm"),
                      "--cache", str(cache)])
         out, err = capsys.readouterr()
         assert code == 0, err
@@ -199,8 +196,9 @@ def test_narrate_then_train_then_eval_with_nothing_left_to_ask(tmp_path, capsys,
 
 def test_narrative_missing_is_zero_nr_features_and_counted(api):
     from spom.data.episode import Episode
-    from spom.encoders.representation import RepresentationConfig
-    from spom.features.table import Encoders, build_features, episode_features
+    from spom.representation import RepresentationConfig
+    from spom.representation.assemble import build_features, episode_features
+    from spom.representation.pool import BackbonePool as Encoders
 
     src = f"openai-embed:{MODEL}:pooled"
     enc = Encoders(RepresentationConfig(sr=["efficientnet-lite0:pooled"], nr=[src], language=[src]))

@@ -16,16 +16,15 @@ import torch
 from safetensors.torch import load_file
 
 import spom
-from conftest import tiny_preset, write_synthetic
+from conftest import preset_file, tiny_preset, write_synthetic
 from spom.cli import main
 from spom.data.layout import read_dataset
 from spom.encoders.efficientnet import EfficientNetLite
 from spom.encoders.registry import Backbone, create_backbone, register
-from spom.encoders.representation import RepresentationConfig
+from spom.representation import RepresentationConfig
 from spom.errors import SpomError
 from spom.experiment import train_run
 from spom.metrics import classification_report
-from spom.model import config
 
 SMALL = "efficientnet-lite0-64px"
 register(SMALL)(lambda: EfficientNetLite("efficientnet-lite0", size=64))
@@ -58,9 +57,8 @@ def finetuned(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("finetune")
     data = write_synthetic(tmp / "data", counts=(("train", 12), ("valid", 4), ("test", 6)))
     out = io.StringIO()
-    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(out):
-        mp.setitem(config.PRESETS, "small", small_preset)
-        code = main(["train", "--data", str(data), "--out", str(tmp / "run"), "--preset", "small",
+    with contextlib.redirect_stdout(out):
+        code = main(["train", "--data", str(data), "--out", str(tmp / "run"), "--preset", preset_file(tmp, small_preset()),
                      "--unfreeze", "--backbone-lr", "1e-3", "--cache", str(tmp / "cache")])
     assert code == 0
     return {"data": data, "run": tmp / "run", "cache": tmp / "cache", "stdout": out.getvalue()}
@@ -79,7 +77,10 @@ def test_checkpoint_holds_changed_backbone_weights_and_says_fine_tuned(finetuned
     cfg = json.loads((ck / "config.json").read_text())
     assert cfg["preset"]["train"]["unfreeze"] == [SMALL] and cfg["preset"]["train"]["backbone_lr"] == 1e-3
     assert cfg["representations"]["fine_tuned"] == [SMALL]
-    assert cfg["image_shapes"] == {f"{SMALL}:pooled": [1, 1280], f"{SMALL}:grid": [4, 112]}
+    layout = cfg["layout"]  # the fine-tuned backbone's slots, as its pooled outputs will be
+    assert layout["fine_tuned"] == [SMALL]
+    assert [(s["source"], s["tokens"], s["dim"]) for s in layout["image"]] == [(f"{SMALL}:pooled", 1, 1280),
+                                                                             (f"{SMALL}:grid", 4, 112)]
     state = load_file(str(ck / "model.safetensors"))
     net = create_backbone(SMALL).net
     pretrained = net.state_dict()
@@ -89,7 +90,7 @@ def test_checkpoint_holds_changed_backbone_weights_and_says_fine_tuned(finetuned
     # every weight on the way to the features moved (the classifier _fc is not used); the
     # BatchNorm statistics stayed (the backbone runs in eval mode)
     assert changed == {k for k, _ in net.named_parameters() if not k.startswith("_fc.")}
-    assert any(k.startswith("decoder.") for k in state)
+    assert any(k.startswith("head.") for k in state)  # the decoder beside the backbone, one model
     # the feature cache holds no features of the fine-tuned backbone, only the language ones
     assert len([p for p in finetuned["cache"].iterdir() if p.is_dir()]) == 1
 

@@ -3,7 +3,8 @@ import json
 import pytest
 import torch
 
-from spom.model.config import Preset, get_preset, offline_preset, paper_preset
+from spom.presets import Preset, get_preset
+from spom.representation import TokenLayout
 from spom.model.repformer import LambdaRepformer
 from spom.errors import SpomError
 
@@ -21,14 +22,14 @@ def _inputs(b=3):
 
 
 def test_paper_preset_is_the_published_decoder():
-    p = paper_preset()
+    p = get_preset("paper")
     d, t = p.decoder, p.train
     assert (d.d_model, d.n_heads, d.enc_layers, d.dec_layers, d.ff, d.dropout) == (512, 8, 4, 4, 2048, 0.4)
     assert (t.optimizer, t.lr, t.weight_decay, t.batch_size, t.epochs) == ("adam", 1e-6, 0.1, 32, 150)
     assert not d.token_embeddings and p.representation.grid_pool == 1
-    m = LambdaRepformer(d, IMAGE, TEXT)
+    m = LambdaRepformer(d, TokenLayout.from_shapes(IMAGE, TEXT))
     n = sum(x.numel() for x in m.parameters())
-    assert 55e6 < n < 70e6  # DESIGN.md §1: ~59-65M depending on input widths
+    assert 55e6 < n < 70e6  # docs/paper.md: ~64.7M in the public code, 64.0M here at its input widths
     assert m.contrast.encoder.layers[0].self_attn.num_heads == 8
 
 
@@ -36,9 +37,9 @@ def test_paper_preset_is_the_published_decoder():
 def test_variants_give_two_logits_and_ignore_padding(variant):
     import dataclasses
 
-    cfg = dataclasses.replace(offline_preset().decoder, variant=variant)
+    cfg = dataclasses.replace(get_preset("offline").decoder, variant=variant)
     torch.manual_seed(0)
-    m = LambdaRepformer(cfg, IMAGE, TEXT).eval()
+    m = LambdaRepformer(cfg, TokenLayout.from_shapes(IMAGE, TEXT)).eval()
     before, after, texts, mask = _inputs()
     out = m(before, after, texts, mask)
     assert out.shape == (3, 2) and torch.isfinite(out).all()
@@ -53,10 +54,10 @@ def test_variants_give_two_logits_and_ignore_padding(variant):
 def test_explicit_difference_adds_a_change_signal_to_stage_one():
     import dataclasses
 
-    with_diff = dataclasses.replace(offline_preset().decoder, explicit_difference=True)
+    with_diff = dataclasses.replace(get_preset("offline").decoder, explicit_difference=True)
     torch.manual_seed(0)
-    m = LambdaRepformer(with_diff, IMAGE, TEXT).eval()
-    plain = LambdaRepformer(dataclasses.replace(with_diff, explicit_difference=False), IMAGE, TEXT).eval()
+    m = LambdaRepformer(with_diff, TokenLayout.from_shapes(IMAGE, TEXT)).eval()
+    plain = LambdaRepformer(dataclasses.replace(with_diff, explicit_difference=False), TokenLayout.from_shapes(IMAGE, TEXT)).eval()
     state = {k: v for k, v in m.state_dict().items() if not k.startswith("difference.")}
     plain.load_state_dict(state)  # the same model apart from the difference layer
     inputs = _inputs()
@@ -72,7 +73,7 @@ def test_explicit_difference_adds_a_change_signal_to_stage_one():
 def test_presets_and_config_round_trip():
     with pytest.raises(SpomError, match="unknown preset 'big'.*offline, paper"):
         get_preset("big")
-    p = offline_preset()
+    p = get_preset("offline")
     assert Preset.from_dict(json.loads(json.dumps(p.to_dict()))) == p
     d = p.to_dict()
     d["decoder"]["wings"] = 2

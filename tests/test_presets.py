@@ -13,7 +13,7 @@ import pytest
 from spom.cli import main
 from spom.data.layout import read_dataset
 from spom.errors import SpomError
-from spom.model.config import Preset, ablate, get_preset, offline_preset, preset_names
+from spom.presets import Preset, ablate, get_preset, preset_names
 
 
 def run(capsys, *argv):
@@ -45,9 +45,9 @@ def test_builtin_presets_load():
     for name in names:
         assert get_preset(name).name == name
     small = get_preset("dinov2-small-siglip")
-    assert small.decoder == offline_preset().decoder  # base = "offline"
+    assert small.decoder == get_preset("offline").decoder  # base = "offline"
     assert small.representation.ar == ["hf-siglip:google/siglip-base-patch16-224:pooled"]
-    assert get_preset("paper-offline").representation.sr == offline_preset().representation.sr
+    assert get_preset("paper-offline").representation.sr == get_preset("offline").representation.sr
 
 
 def test_preset_file_overrides_its_base_and_resolves_relative_paths(tmp_path):
@@ -58,8 +58,8 @@ def test_preset_file_overrides_its_base_and_resolves_relative_paths(tmp_path):
     p = get_preset(str(f))
     assert p.name == "mine"
     assert p.representation.sr == [f"hf-vit:{tmp_path / 'presets' / 'models' / 'vit'}:cls", "efficientnet-lite0:grid"]
-    assert p.representation.language == offline_preset().representation.language  # from the base
-    assert p.decoder.d_model == 64 and p.decoder.n_heads == offline_preset().decoder.n_heads
+    assert p.representation.language == get_preset("offline").representation.language  # from the base
+    assert p.decoder.d_model == 64 and p.decoder.n_heads == get_preset("offline").decoder.n_heads
     assert p.train.lr == 1.0 and isinstance(p.train.lr, float) and p.train.epochs == 2
     # "the paper, but SR + AR and a smaller decoder", written as a file
     f.write_text('base = "paper"\n[representation]\nnr = []\n[decoder]\nenc_layers = 2\n')
@@ -168,7 +168,8 @@ def test_tiny_paper_preset_trains_and_predicts_from_the_cli(tiny_paper, capsys):
                     "language": [f"clip-rn-text:{rn}:pooled", f"hf-text:{root / 'models' / 'bert'}:pooler"]}
     cfg = json.loads((root / "run" / "checkpoint" / "config.json").read_text())
     assert cfg["preset"]["name"] == "tiny-paper" and cfg["representations"] == used
-    assert cfg["image_shapes"][f"clip-rn:{rn}:grid"] == [16, 128]  # the 4×4 layer3 grid, unpooled
+    grid = next(s for s in cfg["layout"]["image"] if s["source"] == f"clip-rn:{rn}:grid")
+    assert (grid["tokens"], grid["dim"]) == (16, 128)  # the 4×4 layer3 grid, unpooled
     ep = read_dataset(data).split("test")[1]
     code, out, err = run(capsys, "predict", "--checkpoint", root / "run", "--instruction", ep.instruction,
                          "--before", ep.before, "--after", ep.after, "--json",

@@ -5,9 +5,9 @@ import pytest
 from PIL import Image
 
 import spom
-from spom.checkpoint import load_checkpoint
 from spom.data.layout import read_dataset
 from spom.errors import SpomError
+from spom.model import LambdaRepformer
 
 
 def test_run_folder_holds_selected_checkpoint_and_seed_summary(trained_run):
@@ -19,7 +19,7 @@ def test_run_folder_holds_selected_checkpoint_and_seed_summary(trained_run):
     assert (trained_run / "checkpoint/model.safetensors").read_bytes() == \
         (trained_run / f"seed{best['seed']}/checkpoint/model.safetensors").read_bytes()
     cfg = json.loads((trained_run / "checkpoint/config.json").read_text())
-    for key in ("preset", "backbones", "dataset", "representations", "temperature", "image_shapes"):
+    for key in ("preset", "backbones", "dataset", "representations", "temperature", "layout"):
         assert key in cfg
     assert cfg["representations"]["NR"] == []  # the synthetic data carries no narratives
     assert len(cfg["dataset"]["fingerprint"]) == 16
@@ -55,7 +55,7 @@ def test_checkpoint_from_other_version_or_incomplete(trained_run, tmp_path):
     cfg["format_version"] = 99
     (bad / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(SpomError, match="format version 99"):
-        load_checkpoint(bad)
+        LambdaRepformer.from_pretrained(bad)
     cfg["format_version"] = 1
     cfg["backbones"]["efficientnet-lite0"] = "efficientnet-lite0/other-preprocessing"
     (bad / "config.json").write_text(json.dumps(cfg))
@@ -63,21 +63,23 @@ def test_checkpoint_from_other_version_or_incomplete(trained_run, tmp_path):
         spom.load(bad)
     (bad / "model.safetensors").unlink()
     with pytest.raises(SpomError, match="model.safetensors: missing checkpoint file"):
-        load_checkpoint(bad)
+        LambdaRepformer.from_pretrained(bad)
     with pytest.raises(SpomError, match="checkpoint not found"):
-        load_checkpoint(tmp_path / "nothing")
+        LambdaRepformer.from_pretrained(tmp_path / "nothing")
 
 
 def test_swap_candidates_prefer_nearest_other_task_instruction():
     import torch
 
-    from spom.features.table import FeatureTable
+    from spom.representation import TokenLayout
+    from spom.representation.assemble import FeatureTable
     from spom.train import swap_candidates
 
     vecs = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [0.95, 0.05]])[:, None, :]
     # instructions: 0 "open the drawer", 1 "close the drawer", 2 "press the button", 3 paraphrase of 0
     table = FeatureTable({}, {}, {"t:pooled": vecs}, torch.ones(4, 1, dtype=torch.bool),
-                         ["o", "c", "b", "o2"], torch.tensor([0, 3, 1, 2]), torch.tensor([1, 1, 1, 1]))
+                         ["o", "c", "b", "o2"], torch.tensor([0, 3, 1, 2]), torch.tensor([1, 1, 1, 1]),
+                         TokenLayout.from_shapes({}, {"t:pooled": (1, 2)}))
     cands = swap_candidates(table, ["open", "open", "close", "button"], k=2)
     assert cands[0] == [1, 2] and cands[1] == [1, 2]  # never the task's own paraphrase (3 or 0)
     assert cands[2][0] == 3  # nearest instruction of another task first

@@ -3,14 +3,15 @@
 Nothing is loaded at import time; `spom.load(checkpoint)` builds a predictor on demand.
 """
 
-__version__ = "0.1.0"
+from spom.version import __version__
 
 
-def load(checkpoint, device: str = "cpu"):
-    """Load a checkpoint (a run folder or its checkpoint file) as a ready `Predictor`."""
+def load(checkpoint):
+    """A ready `Predictor` from a checkpoint folder, a file in it, a run folder holding
+    `checkpoint/`, or a Hugging Face Hub repo id ("user/repo", through the hub cache)."""
     from spom.predict import Predictor
 
-    return Predictor.load(checkpoint, device=device)
+    return Predictor.load(checkpoint)
 
 
 __all__ = ["load", "__version__"]

@@ -32,3 +32,13 @@ def replace_dir(tmp, final) -> None:
     if final.exists():
         shutil.rmtree(final)
     Path(tmp).rename(final)
+
+
+def copy_dir(src, dst) -> None:
+    """Copy a folder into place whole: copied beside `dst` under a temp name, then renamed."""
+    dst = Path(dst)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    shutil.copytree(src, tmp)
+    replace_dir(tmp, dst)

@@ -15,7 +15,7 @@ from spom.atomic import atomic_write_json
 from spom.data.layout import read_dataset
 from spom.evaluate import swap_accuracy
 from spom.metrics import format_mean_std
-from spom.model.config import offline_preset
+from spom.presets import get_preset
 
 DEMO_EPISODES = 1200
 DEMO_SEEDS = (0, 1, 2)
@@ -32,7 +32,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     data = build_metaworld(out / "data", episodes=episodes or DEMO_EPISODES, seed=0)
     ds = read_dataset(data, strict=True)
     t_data = time.time() - t0
-    preset = offline_preset()
+    preset = get_preset("offline")
     if epochs:
         preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs))
     summary = train_run(ds, out, preset, seeds=seeds,

@@ -8,16 +8,15 @@ from pathlib import Path
 
 import numpy as np
 
-from spom.atomic import atomic_write_json
-from spom.checkpoint import copy_checkpoint, save_checkpoint
+from spom.atomic import atomic_write_json, copy_dir
 from spom.data.layout import Dataset, fingerprint
 from spom.errors import SpomError
 from spom.evaluate import episode_report, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
-from spom.features.table import Encoders, episode_features
 from spom.metrics import mcnemar, mean_std
-from spom.model.config import Preset
-from spom.finetune import check_unfreeze, cost_warning, representations
+from spom.presets import Preset
+from spom.representation.assemble import episode_features
+from spom.representation.pool import BackbonePool
 from spom.train import fit, predict_logits, probs_from_logits
 
 THRESHOLD = 0.5
@@ -36,11 +35,18 @@ def resolve_representation(preset: Preset, ds: Dataset) -> Preset:
 
 
 def load_tables(ds: Dataset, preset: Preset, cache_dir, splits=("train", "valid", "test"), progress=True,
-                encoders: Encoders | None = None):
-    encoders = encoders or Encoders(preset.representation, preset.train.unfreeze)
+                pool: BackbonePool | None = None):
+    pool = pool or BackbonePool(preset.representation, preset.train.unfreeze)
     cache = FeatureCache(cache_dir)
-    tables = {s: episode_features(encoders, ds.split(s), cache, progress) for s in splits if s in ds.splits}
-    return tables, encoders, cache
+    tables = {s: episode_features(pool, ds.split(s), cache, progress) for s in splits if s in ds.splits}
+    return tables, pool, cache
+
+
+def cost_warning(names: list[str], n_train: int, n_valid: int, epochs: int, seeds: int) -> str:
+    per_epoch = 2 * (n_train + n_valid)  # before + after, training and validation passes
+    return (f"warning: fine-tuning {', '.join(names)} end to end, no feature cache: every epoch "
+            f"re-encodes every image (~{per_epoch} images an epoch, {per_epoch * epochs * seeds} in all "
+            f"over {epochs} epochs × {seeds} seed(s)); far slower than frozen training")
 
 
 def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrastive",), cache_dir=None,
@@ -52,12 +58,12 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             raise SpomError(f"{ds.root}: {required} episode {unlabelled[0]} has no label "
                             "('succeeded' is null); unlabelled data serves predict and eval --no-labels")
     preset = resolve_representation(preset, ds)
-    encoders = Encoders(preset.representation, preset.train.unfreeze)
+    pool = BackbonePool(preset.representation, preset.train.unfreeze)
     if preset.train.unfreeze:
-        check_unfreeze(preset.representation, preset.train.unfreeze, encoders.get)
+        pool.check_fine_tunable()
         log(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
                          preset.train.epochs, len(seeds)))
-    tables, encoders, cache = load_tables(ds, preset, cache_dir, progress=progress, encoders=encoders)
+    tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress, pool=pool)
     log(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"
         + (f", {cache.stats['corrupt']} corrupt entries recomputed" if cache.stats["corrupt"] else ""))
     if preset.representation.nr:
@@ -66,9 +72,9 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             "(narrative missing: zero NR features)")
     train_tasks = [e.task for e in ds.split("train")]
     test_eps = ds.splits.get("test")
-    meta_base = {"backbones": encoders.ids(), "threshold": THRESHOLD,
+    meta_base = {"backbones": pool.ids(), "threshold": THRESHOLD,
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
-    summary = {"preset": preset.name, "representations": representations(preset),
+    summary = {"preset": preset.name, "representations": preset.representation.used(preset.train.unfreeze),
                "seeds": list(seeds), "models": {}}
     test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
     for variant in variants:
@@ -79,22 +85,21 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
         for seed in seeds:
             tcfg = dataclasses.replace(preset.train, seed=seed)
             model, hist = fit(decoder, tcfg, tables["train"], tables["valid"], train_tasks, progress,
-                              desc=f"{VARIANT_NAMES[variant]} seed {seed}", encoders=encoders)
+                              desc=f"{VARIANT_NAMES[variant]} seed {seed}", pool=pool)
             run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
                    "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
             if test_eps:
                 probs = probs_from_logits(predict_logits(model, tables["test"]), hist["temperature"])
                 run["test"] = episode_report(test_eps, probs, THRESHOLD)
                 test_probs[variant, seed] = probs
-            ckpt = save_checkpoint(vdir / f"seed{seed}" / "checkpoint", model,
-                                   dataclasses.replace(vpreset, train=tcfg),
-                                   {**meta_base, "image_shapes": model.image_shapes, "text_shapes": model.text_shapes,
-                                    "temperature": hist["temperature"], "history": hist["history"],
-                                    "metrics": dict(run)})
+            ckpt = model.save_pretrained(vdir / f"seed{seed}" / "checkpoint",
+                                         dataclasses.replace(vpreset, train=tcfg).to_dict(),
+                                         {**meta_base, "temperature": hist["temperature"],
+                                          "history": hist["history"], "metrics": dict(run)})
             run["checkpoint"] = str(ckpt)
             runs.append(run)
         best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
-        copy_checkpoint(best["checkpoint"], vdir / "checkpoint")
+        copy_dir(best["checkpoint"], vdir / "checkpoint")
         entry = {"name": VARIANT_NAMES[variant], "selected_seed": best["seed"],
                  "valid_accuracy": mean_std([r["valid_accuracy"] for r in runs]),
                  "runs": [{k: v for k, v in r.items() if k != "test"} for r in runs]}

@@ -5,36 +5,40 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from spom.checkpoint import load_checkpoint
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
-from spom.features.table import Encoders, build_features, episode_features
+from spom.model.repformer import LambdaRepformer
+from spom.presets import Preset
+from spom.representation.assemble import build_features, episode_features
+from spom.representation.pool import BackbonePool
 from spom.train import predict_logits, probs_from_logits
 
 
 class Predictor:
-    def __init__(self, model, preset, config: dict):
+    def __init__(self, model: LambdaRepformer):
         self.model = model
-        self.preset = preset
-        self.config = config
-        self.threshold = float(config.get("threshold", 0.5))
-        self.temperature = float(config.get("temperature", 1.0))
+        self.config = model.config
+        self.preset = Preset.from_dict(self.config["preset"])
+        self.threshold = float(self.config.get("threshold", 0.5))
+        self.temperature = float(self.config.get("temperature", 1.0))
         # Fine-tuned backbones run inside the model (on pixels), with the checkpoint's weights.
-        self.encoders = Encoders(preset.representation, preset.train.unfreeze)
-        self.encoders.shapes = {s: tuple(v) for s, v in config.get("image_shapes", {}).items()}
+        self.pool = BackbonePool(self.preset.representation, model.layout.fine_tuned, model.layout)
 
     @classmethod
-    def load(cls, path, device: str = "cpu") -> "Predictor":
-        if device != "cpu":
-            raise SpomError(f"device {device!r}: this build of spom runs on the CPU only")
-        model, preset, config = load_checkpoint(path)
-        pred = cls(model, preset, config)
+    def load(cls, path) -> "Predictor":
+        model = LambdaRepformer.from_pretrained(path)
+        try:
+            pred = cls(model)
+        except (KeyError, TypeError) as e:
+            raise SpomError(f"{path}: incomplete checkpoint config (field {e})") from None
+        except SpomError as e:
+            raise SpomError(f"{path}: {e}") from None
         pred._check_backbones(path)
         return pred
 
     def _check_backbones(self, path) -> None:
         # The same weights *and* preprocessing as in training, or the features mean something else.
-        have, want = self.encoders.ids(), self.config.get("backbones", {})
+        have, want = self.pool.ids(), self.config.get("backbones", {})
         for name, bid in want.items():
             if have.get(name) != bid:
                 raise SpomError(f"{path}: checkpoint was trained with backbone {bid!r}; "
@@ -51,8 +55,7 @@ class Predictor:
                      narratives: list[tuple[str, str]] | None = None,
                      cache: FeatureCache | None = None, progress: bool = False) -> np.ndarray:
         with torch.inference_mode():
-            table = build_features(self.encoders, instructions, befores, afters, None, narratives,
-                                   cache, progress)
+            table = build_features(self.pool, instructions, befores, afters, None, narratives, cache, progress)
             return self._probs(table)
 
     def predict(self, instruction: str, before, after, narrative_before: str | None = None,
@@ -64,4 +67,7 @@ class Predictor:
 
     def predict_episodes(self, episodes, cache: FeatureCache | None = None, progress: bool = True) -> np.ndarray:
         with torch.inference_mode():
-            return self._probs(episode_features(self.encoders, episodes, cache, progress))
+            return self._probs(episode_features(self.pool, episodes, cache, progress))
+
+    def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
+        return self.model.push_to_hub(repo_id, private, token)

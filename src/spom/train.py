@@ -1,42 +1,74 @@
-"""Training on cached frozen features (on pixels for fine-tuned backbones, finetune.py): model
-selection on validation accuracy, temperature calibration on validation, test evaluated with the
-selected model, mean ± std over seeds."""
+"""The training recipe: the decoder (and any fine-tuned backbones) trained on the λ-representation
+of the training split, selected on validation accuracy, calibrated by temperature scaling on
+validation (docs/paper.md for the published settings)."""
 
 from __future__ import annotations
 
 import copy
+import math
 import random
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from spom.features.table import PIXELS, Encoders, FeatureTable
-from spom.finetune import FineTuned, decoder_shapes
-from spom.model.config import DecoderConfig, TrainConfig
-from spom.model.repformer import LambdaRepformer
+from spom.errors import require
+from spom.model.repformer import DecoderConfig, LambdaRepformer
+from spom.representation.assemble import FeatureTable
+from spom.representation.pool import BackbonePool
+
+OPTIMIZERS = ("adam", "adamw")
 
 
-def shapes(table: FeatureTable) -> tuple[dict, dict]:
-    image = {s: tuple(t.shape[1:]) for s, t in table.before.items()}
-    text = {s: tuple(t.shape[1:]) for s, t in table.texts.items()}
-    return image, text
+@dataclass
+class TrainConfig:
+    """The defaults are the offline preset's (presets/offline.toml); presets/paper.toml holds the
+    public code's (Adam 1e-6, coupled L2 0.1, batch 32, 150 epochs)."""
+
+    epochs: int = 30
+    batch_size: int = 32
+    optimizer: str = "adamw"  # "adam": coupled L2, as the public code's Adam(weight_decay=0.1); "adamw": decoupled
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    # Fraction of each batch's successes re-paired with another task's instruction (nearest in
+    # language space, so antonyms first) and labelled failure, as SP-RT-1 built its negatives.
+    swap_augment: float = 0.25
+    seed: int = 0
+    # Image backbones fine-tuned end to end with the decoder (the paper's unfrozen table; no
+    # feature cache for them), at their own small learning rate.
+    unfreeze: list[str] = field(default_factory=list)
+    backbone_lr: float = 1e-5
+
+    def __post_init__(self):
+        for name, low in (("epochs", 1), ("batch_size", 2), ("seed", 0)):  # BatchNorm needs two samples
+            v = getattr(self, name)
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= low, f"train.{name}",
+                    f"must be an integer of at least {low}", v)
+        require(self.optimizer in OPTIMIZERS, "train.optimizer", f"must be one of {', '.join(OPTIMIZERS)}",
+                self.optimizer)
+        for name in ("lr", "backbone_lr"):
+            v = getattr(self, name)
+            require(_number(v) and math.isfinite(v) and v > 0, f"train.{name}", "must be a positive number", v)
+        require(_number(self.weight_decay) and math.isfinite(self.weight_decay) and self.weight_decay >= 0,
+                "train.weight_decay", "must be a number of at least 0", self.weight_decay)
+        require(_number(self.swap_augment) and 0.0 <= self.swap_augment < 1.0, "train.swap_augment",
+                "must be a number in [0, 1)", self.swap_augment)
+        require(isinstance(self.unfreeze, list) and all(isinstance(n, str) and n for n in self.unfreeze),
+                "train.unfreeze", "must be a list of backbone names", self.unfreeze)
 
 
-def batch_inputs(table: FeatureTable, idx: torch.Tensor, instr: torch.Tensor | None = None):
-    """The model's inputs for samples idx (optionally with other instructions)."""
-    instr = table.instr_idx[idx] if instr is None else instr
-    return ({s: t[idx] for s, t in table.before.items()}, {s: t[idx] for s, t in table.after.items()},
-            {s: t[instr] for s, t in table.texts.items()}, table.text_mask[instr])
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 @torch.no_grad()
 def predict_logits(model: LambdaRepformer, table: FeatureTable, batch_size: int | None = None) -> torch.Tensor:
     if batch_size is None:  # pixels run through a backbone: smaller batches bound the memory
-        batch_size = 32 if any(s.startswith(PIXELS) for s in table.before) else 256
+        batch_size = 32 if table.layout.fine_tuned else 256
     model.eval()
-    out = [model(*batch_inputs(table, torch.arange(i, min(i + batch_size, len(table)))))
+    out = [model(*table.batch(torch.arange(i, min(i + batch_size, len(table)))))
            for i in range(0, len(table), batch_size)]
     return torch.cat(out) if out else torch.zeros(0, 2)
 
@@ -76,34 +108,29 @@ def swap_candidates(table: FeatureTable, tasks: list[str | None], k: int = 3) ->
     return out
 
 
-def make_optimizer(model, cfg: TrainConfig):
-    params = model.param_groups(cfg.lr, cfg.weight_decay, cfg.backbone_lr) \
-        if isinstance(model, FineTuned) else model.parameters()
+def make_optimizer(model: LambdaRepformer, cfg: TrainConfig):
+    groups = model.param_groups(cfg.lr, cfg.weight_decay, cfg.backbone_lr)
     if cfg.optimizer == "adam":  # coupled L2, as the public code's torch.optim.Adam(weight_decay=0.1)
-        return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    return torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        return torch.optim.Adam(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
-def make_model(decoder: DecoderConfig, cfg: TrainConfig, table: FeatureTable, encoders: Encoders | None):
-    """The decoder alone on cached features, or wrapped with fresh copies of the backbones that
-    cfg.unfreeze fine-tunes (each seed starts from the pretrained weights)."""
-    image, text = shapes(table)
-    if not cfg.unfreeze:
-        return LambdaRepformer(decoder, image, text)
-    backbones = {n: copy.deepcopy(encoders.get(n)) for n in cfg.unfreeze}
-    return FineTuned(LambdaRepformer(decoder, decoder_shapes(image, encoders.rep, backbones), text),
-                     encoders.rep, backbones)
+def make_model(decoder: DecoderConfig, table: FeatureTable, pool: BackbonePool | None = None) -> LambdaRepformer:
+    """A fresh model for the table's layout; its fine-tuned backbones are fresh copies of the
+    pool's (each seed starts from the pretrained weights)."""
+    backbones = {n: copy.deepcopy(pool.get(n)) for n in table.layout.fine_tuned}
+    return LambdaRepformer(decoder, table.layout, backbones)
 
 
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
         train_tasks: list[str | None], progress: bool = True, desc: str = "train",
-        encoders: Encoders | None = None) -> tuple[LambdaRepformer | FineTuned, dict]:
+        pool: BackbonePool | None = None) -> tuple[LambdaRepformer, dict]:
     """Train one model; returns the best-validation-accuracy model and its history. With
-    cfg.unfreeze, the tables hold those backbones' pixels and encoders supplies the backbones."""
+    fine-tuned backbones, the tables hold their pixels and the pool supplies the backbones."""
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model = make_model(decoder, cfg, train, encoders)
+    model = make_model(decoder, train, pool)
     opt = make_optimizer(model, cfg)
     y = train.labels
     n_pos = float(y.sum())
@@ -132,7 +159,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
                     if target[j] == 1 and candidates[i] and rng.random() < s:
                         instr[j] = candidates[i][rng.integers(len(candidates[i]))]
                         target[j] = 0
-            logits = model(*batch_inputs(train, idx, instr))
+            logits = model(*train.batch(idx, instr))
             loss = F.cross_entropy(logits, target, weight=weights)
             opt.zero_grad()
             loss.backward()

@@ -1,4 +1,4 @@
-"""Contrastive λ-Repformer's decoder, as configured in the public code (DESIGN.md §1).
+"""Contrastive λ-Repformer's decoder, as configured in the public code (docs/paper.md).
 
     h_diff  = Transformer_1(src = λ(before), tgt = λ(after))   # cross-attention after → before
               (offline preset: tgt = λ(after) + Linear(λ(after) − λ(before)), explicit_difference)
@@ -8,20 +8,69 @@
 attention="self" (the paper's attention ablation) replaces each encoder-decoder Transformer by
 one stack of self-attention layers over [src; tgt], whose tgt positions are the stage's output.
 
-Every feature source has its own Linear to d_model. Inputs are the dicts of a FeatureTable.
+Every feature source has its own Linear to d_model; the token layout (representation/layout.py)
+says which sources, in which order. Image backbones that are fine-tuned (the paper's unfrozen
+table) live inside the model and run on preprocessed pixels in the forward pass, so the loss
+trains them too. Saving and loading: model/pretrained.py.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn as nn
 
-from spom.model.config import ATTENTIONS, VARIANTS, DecoderConfig
-from spom.errors import SpomError
+from spom.errors import require
+from spom.model.pretrained import PretrainedModel
+from spom.representation.layout import TokenLayout, pixel_key, slot_tensor
+
+VARIANTS = ("contrastive", "after_only", "instruction_only")
+ATTENTIONS = ("cross", "self")
 
 
-def _key(source: str) -> str:
-    return source.replace(".", "_").replace(":", "__")  # ModuleDict keys cannot hold dots
+@dataclass
+class DecoderConfig:
+    """The defaults are the offline preset's (presets/offline.toml); presets/paper.toml holds the
+    public code's (d 512, 8 heads, 4+4 layers, FF 2048, dropout 0.4)."""
+
+    # contrastive: the λ-Repformer (before→after, then language→difference).
+    # after_only / instruction_only: sanity models that see less (same code, stages skipped).
+    variant: str = "contrastive"
+    d_model: int = 128
+    n_heads: int = 4
+    enc_layers: int = 1
+    dec_layers: int = 1
+    ff: int = 256
+    dropout: float = 0.1
+    head_hidden: int = 128
+    # A learned embedding per source token (type + grid position). The public code has none;
+    # without it the pooled grid is an unordered set of patches.
+    token_embeddings: bool = True
+    # Stage 1's target is λ(after) + Linear(λ(after) − λ(before)) instead of λ(after) alone: an
+    # explicit per-token change signal (grid tokens are aligned, the camera is fixed). The public
+    # code has none; on 840 training episodes the cross-attention alone does not find it reliably.
+    explicit_difference: bool = True
+    # "cross": each stage an encoder-decoder Transformer (the public code). "self": the paper's
+    # attention ablation, self-attention over [src; tgt] at the same parameter budget.
+    attention: str = "cross"
+
+    def __post_init__(self):
+        require(self.variant in VARIANTS, "decoder.variant", f"must be one of {', '.join(VARIANTS)}", self.variant)
+        require(self.attention in ATTENTIONS, "decoder.attention", f"must be one of {', '.join(ATTENTIONS)}",
+                self.attention)
+        for name in ("d_model", "n_heads", "enc_layers", "dec_layers", "ff", "head_hidden"):
+            v = getattr(self, name)
+            require(isinstance(v, int) and not isinstance(v, bool) and v >= 1, f"decoder.{name}",
+                    "must be an integer of at least 1", v)
+        require(self.d_model % self.n_heads == 0, "decoder.n_heads", f"must divide d_model ({self.d_model})",
+                self.n_heads)
+        require(isinstance(self.dropout, (int, float)) and 0.0 <= self.dropout < 1.0, "decoder.dropout",
+                "must be a number in [0, 1)", self.dropout)
+
+
+def _key(name: str) -> str:
+    return name.replace(".", "_").replace(":", "__")  # ModuleDict keys cannot hold dots
 
 
 class AttentionPool(nn.Module):
@@ -99,8 +148,6 @@ def _no_pad(x: torch.Tensor) -> torch.Tensor:
 
 
 def _stage(cfg: DecoderConfig) -> nn.Module:
-    if cfg.attention not in ATTENTIONS:
-        raise SpomError(f"unknown decoder attention {cfg.attention!r} (available: {', '.join(ATTENTIONS)})")
     return _transformer(cfg) if cfg.attention == "cross" else SelfAttentionStage(cfg)
 
 
@@ -111,27 +158,63 @@ def _attend(stage: nn.Module, src, tgt, src_pad=None, tgt_pad=None) -> torch.Ten
                  memory_key_padding_mask=src_pad)
 
 
-class LambdaRepformer(nn.Module):
-    def __init__(self, cfg: DecoderConfig, image_shapes: dict[str, tuple[int, int]],
-                 text_shapes: dict[str, tuple[int, int]]):
+class LambdaRepformer(PretrainedModel):
+    config_class = DecoderConfig
+
+    def __init__(self, cfg: DecoderConfig, layout: TokenLayout, backbones: dict | None = None):
+        """backbones: name → TrainableImageBackbone for each of layout.fine_tuned."""
         super().__init__()
-        if cfg.variant not in VARIANTS:
-            raise SpomError(f"unknown decoder variant {cfg.variant!r} (available: {', '.join(VARIANTS)})")
-        self.cfg = cfg
-        # The feature shapes it was built for (checkpoint meta; source → (tokens, dim)).
-        self.image_shapes, self.text_shapes = dict(image_shapes), dict(text_shapes)
+        self.cfg, self.layout = cfg, layout
         d = cfg.d_model
-        self.image = Projection(image_shapes, d, cfg.token_embeddings) if cfg.variant != "instruction_only" else None
-        self.text = Projection(text_shapes, d, cfg.token_embeddings)
+        image, text = layout.image_shapes(), layout.text_shapes()
+        self.image = Projection(image, d, cfg.token_embeddings) if cfg.variant != "instruction_only" else None
+        self.text = Projection(text, d, cfg.token_embeddings)
         self.contrast = _stage(cfg) if cfg.variant == "contrastive" else None
         self.difference = nn.Linear(d, d) if self.contrast is not None and cfg.explicit_difference else None
         self.align = _stage(cfg)
         self.pool = AttentionPool(d)
         self.head = nn.Sequential(nn.Linear(d, cfg.head_hidden), nn.BatchNorm1d(cfg.head_hidden),
                                   nn.ReLU(), nn.Linear(cfg.head_hidden, 2))
+        backbones = backbones or {}
+        missing = [n for n in layout.fine_tuned if n not in backbones]
+        if missing:
+            raise ValueError(f"fine-tuned backbone(s) {missing} not given")
+        self.backbones = {n: backbones[n] for n in layout.fine_tuned}
+        self.nets = nn.ModuleDict({_key(n): bb.net for n, bb in self.backbones.items()})
+
+    def train(self, mode: bool = True) -> "LambdaRepformer":
+        # Fine-tuned backbones keep their pretrained BatchNorm statistics: batches of 32 (or
+        # fewer) are too small to re-estimate them, so they always run in eval mode.
+        super().train(mode)
+        self.nets.eval()
+        return self
+
+    def param_groups(self, lr: float, weight_decay: float, backbone_lr: float) -> list[dict]:
+        """The decoder at lr; fine-tuned backbones at backbone_lr and without weight decay (it
+        would pull pretrained weights towards zero)."""
+        decoder = [p for n, p in self.named_parameters() if not n.startswith("nets.")]
+        groups = [{"params": decoder, "lr": lr, "weight_decay": weight_decay}]
+        if len(self.nets):
+            groups.append({"params": list(self.nets.parameters()), "lr": backbone_lr, "weight_decay": 0.0})
+        return groups
+
+    def _tuned_slots(self, before: dict, after: dict) -> tuple[dict, dict]:
+        """The fine-tuned backbones' slots, computed from their pixels (before and after in one pass)."""
+        before, after = dict(before), dict(after)
+        for name, bb in self.backbones.items():
+            key = pixel_key(name)
+            n = len(before[key])
+            out = bb.forward_batch(torch.cat([before.pop(key), after.pop(key)]).float())
+            for slot in self.layout.tuned_slots(name):
+                t = slot_tensor(out, slot.output, self.layout.grid_pool)
+                before[slot.key], after[slot.key] = t[:n], t[n:]
+        return before, after
 
     def forward(self, before: dict, after: dict, texts: dict, text_mask: torch.Tensor) -> torch.Tensor:
-        """Returns logits B×2 (index 1 = success). text_mask: B×L, True for real tokens."""
+        """Returns logits B×2 (index 1 = success). before/after: slot key → B×T×D (and pixels of
+        fine-tuned backbones); texts: language source → B×L×D; text_mask: B×L, True = real token."""
+        if self.backbones:
+            before, after = self._tuned_slots(before, after)
         lang, pad = self.text(texts), ~text_mask
         if self.cfg.variant == "contrastive":
             hb, ha = self.image(before), self.image(after)

@@ -1,10 +1,12 @@
-"""Frozen features of a set of samples, as in-memory tensors the decoder trains on.
+"""Assembly of the λ-representation for a set of samples: the FeatureTable the decoder reads.
 
-Images: per source, before and after tensors N×T×D (grid sources pooled k×k). Instructions are
-stored once per distinct text (U×L×D per language source, with a token mask), and each sample
-points at its instruction by index, so an instruction can be swapped without re-encoding.
-NR sources embed each image's narrative; an image without one (its narrator failed: "narrative
-missing") gets zero NR vectors, and the table counts them.
+Images: per slot key (layout.py), before and after tensors N×T×D, from the feature cache (grid
+sources pooled k×k); a fine-tuned backbone's images instead enter as preprocessed pixels, and
+the model computes their slots. Instructions are stored once per distinct text (U×L×D per
+language source, with a token mask), and each sample points at its instruction by index, so an
+instruction can be swapped without re-encoding. NR sources embed each image's narrative; an
+image without one (its narrator failed: "narrative missing") gets zero NR vectors, which the
+source's Linear maps to its bias alone: one fixed "no narrative" token the decoder learns.
 """
 
 from __future__ import annotations
@@ -13,77 +15,44 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from spom.data.images import load_rgb
-from spom.encoders.registry import Backbone, create_backbone
-from spom.encoders.representation import RepresentationConfig, split_source
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
 from spom.features.extract import encode_cached
-
-PIXELS = "pixels:"  # "pixels:<backbone>": a fine-tuned backbone's preprocessed images, N×C×H×W
+from spom.representation.config import split_source
+from spom.representation.layout import TokenLayout, pixel_key, pooled_tokens, slot_key, slot_tensor
+from spom.representation.pool import BackbonePool
 
 
 @dataclass
 class FeatureTable:
-    before: dict[str, torch.Tensor]  # source → N×T×D (SR, AR and NR sources), or PIXELS + backbone
+    before: dict[str, torch.Tensor]  # slot key → N×T×D, or pixel_key(backbone) → N×C×H×W
     after: dict[str, torch.Tensor]
     texts: dict[str, torch.Tensor]  # language source → U×T×D
     text_mask: torch.Tensor  # U×(sum of language tokens), True = real token
     instructions: list[str]  # the U distinct instructions
     instr_idx: torch.Tensor  # N, index into instructions
     labels: torch.Tensor | None  # N (1 = success) or None when unlabelled
+    layout: TokenLayout
     narratives_missing: int = 0  # images whose NR features are zero (no narrative)
 
     def __len__(self) -> int:
         return len(self.instr_idx)
 
-
-class Encoders:
-    """The backbones a representation needs, created on first use and kept. Image backbones in
-    `unfrozen` are fine-tuned (finetune.py): their images stay pixels, never cached features."""
-
-    def __init__(self, rep: RepresentationConfig, unfrozen=()):
-        self.rep = rep
-        self.unfrozen = set(unfrozen)
-        self._made: dict[str, Backbone] = {}
-        self._narrator = None
-        # Feature shapes a checkpoint recorded (source → (tokens, dim)): the size of an NR source
-        # when no narrative of a batch could be embedded.
-        self.shapes: dict[str, tuple[int, int]] = {}
-
-    def get(self, name: str) -> Backbone:
-        if name not in self._made:
-            self._made[name] = create_backbone(name)
-        return self._made[name]
-
-    def narrator(self):
-        if self._narrator is None:
-            from spom.encoders.narrators import create_narrator
-
-            self._narrator = create_narrator(self.rep.narrator)
-        return self._narrator
-
-    def ids(self) -> dict[str, str]:
-        return {n: self.get(n).id for n in self.rep.image_backbones() + self.rep.text_backbones()}
-
-
-def _pool_grid(x: torch.Tensor, k: int) -> torch.Tensor:
-    if k <= 1:
-        return x
-    n, t, d = x.shape
-    side = int(round(t ** 0.5))
-    g = x.transpose(1, 2).reshape(n, d, side, side)
-    return F.avg_pool2d(g, k, ceil_mode=True).flatten(2).transpose(1, 2).contiguous()
+    def batch(self, idx: torch.Tensor, instr: torch.Tensor | None = None):
+        """The model's inputs for samples idx (optionally with other instructions)."""
+        instr = self.instr_idx[idx] if instr is None else instr
+        return ({k: t[idx] for k, t in self.before.items()}, {k: t[idx] for k, t in self.after.items()},
+                {k: t[instr] for k, t in self.texts.items()}, self.text_mask[instr])
 
 
 def _stack(rows: list[dict], output: str) -> torch.Tensor:
     return torch.from_numpy(np.stack([r[output] for r in rows]).astype(np.float32))
 
 
-def _pixels(backbone: Backbone, images: list, progress, desc) -> torch.Tensor:
+def _pixels(backbone, images: list, progress, desc) -> torch.Tensor:
     """A fine-tuned backbone's input: each image preprocessed once and kept in memory, as float16
     (half the memory; train and predict both go through here, so they see the same values)."""
     chunks = range(0, len(images), 64)
@@ -91,27 +60,26 @@ def _pixels(backbone: Backbone, images: list, progress, desc) -> torch.Tensor:
                       for i in tqdm(chunks, desc=desc, unit="batch", disable=not progress, leave=False)])
 
 
-def _image_sources(encoders: Encoders, images: list, cache, progress, desc) -> dict[str, torch.Tensor]:
-    rep = encoders.rep
+def _image_slots(pool: BackbonePool, images: list, cache, progress, desc) -> dict[str, torch.Tensor]:
+    rep = pool.rep
     out = {}
     for name in rep.image_backbones():
-        if name in encoders.unfrozen:
-            out[PIXELS + name] = _pixels(encoders.get(name), images, progress, f"{desc} {name} pixels")
+        if name in pool.fine_tuned:
+            out[pixel_key(name)] = _pixels(pool.get(name), images, progress, f"{desc} {name} pixels")
             continue
-        rows = encode_cached(encoders.get(name), images, cache, progress=progress, desc=f"{desc} {name}")
+        rows = encode_cached(pool.get(name), images, cache, progress=progress, desc=f"{desc} {name}")
         for src in rep.image_sources():
             bb, output = split_source(src)
             if bb == name:
-                t = _stack(rows, output)
-                out[src] = _pool_grid(t, rep.grid_pool) if output == "grid" else t
+                out[src] = slot_tensor({output: _stack(rows, output)}, output, rep.grid_pool)
     return out
 
 
-def _text_sources(encoders: Encoders, texts: list[str], sources: list[str], cache, progress):
+def _text_sources(pool: BackbonePool, texts: list[str], sources: list[str], cache, progress):
     out, masks = {}, []
     for src in sources:
         name, output = split_source(src)
-        rows = encode_cached(encoders.get(name), texts, cache, batch_size=64, progress=progress,
+        rows = encode_cached(pool.get(name), texts, cache, batch_size=64, progress=progress,
                              desc=f"text {name}")
         out[src] = _stack(rows, output)
         if f"{output}_mask" in rows[0]:
@@ -121,7 +89,7 @@ def _text_sources(encoders: Encoders, texts: list[str], sources: list[str], cach
     return out, torch.cat(masks, dim=1)
 
 
-def _narratives(encoders: Encoders, instructions, befores, afters, narratives, cache, progress,
+def _narratives(pool: BackbonePool, instructions, befores, afters, narratives, cache, progress,
                 missing_ok: bool) -> tuple[list, list]:
     """Before and after texts per sample (None: narrative missing). Texts the caller lacks come
     from the configured narrator (through the narrative cache), else are an error unless
@@ -132,12 +100,12 @@ def _narratives(encoders: Encoders, instructions, befores, afters, narratives, c
         if any(t is not None and not isinstance(t, str) for t in pair):
             raise SpomError(f"sample {i}: narrative_before / narrative_after must be text or null")
     gaps = [(side, i) for side in (0, 1) for i in range(len(pairs)) if texts[side][i] is None]
-    if gaps and encoders.rep.narrator:
+    if gaps and pool.rep.narrator:
         from spom.features.narratives import NarrativeCache, narrate_images, narrative_cache_dir
 
         ncache = NarrativeCache(narrative_cache_dir(cache.root)) if cache is not None else None
         images = [(befores, afters)[side][i] for side, i in gaps]
-        done = narrate_images(encoders.narrator(), images, [instructions[i] for _, i in gaps], ncache,
+        done = narrate_images(pool.narrator(), images, [instructions[i] for _, i in gaps], ncache,
                               progress=progress)
         for (side, i), text in zip(gaps, done.texts):
             texts[side][i] = text
@@ -146,66 +114,85 @@ def _narratives(encoders: Encoders, instructions, befores, afters, narratives, c
     return texts[0], texts[1]
 
 
-def _nr_sources(encoders: Encoders, texts: list, cache, progress) -> dict[str, torch.Tensor]:
-    """NR features; a missing narrative gets zero vectors, which the source's Linear maps to its
-    bias alone: one fixed "no narrative" token the decoder learns to read as such."""
+def _nr_slots(pool: BackbonePool, texts: list, cache, progress) -> dict[str, torch.Tensor]:
+    """NR features; a missing narrative gets zero vectors (the "no narrative" token)."""
     present = [i for i, t in enumerate(texts) if t is not None]
-    out, _ = _text_sources(encoders, [texts[i] for i in present], encoders.rep.nr, cache, progress) \
+    out, _ = _text_sources(pool, [texts[i] for i in present], pool.rep.nr, cache, progress) \
         if present else ({}, None)
+    known = pool.layout.image_shapes() if pool.layout is not None else {}
     full = {}
-    for src in encoders.rep.nr:
-        name, output = split_source(src)
+    for src in pool.rep.nr:
+        key, (name, output) = slot_key("nr", src), split_source(src)
         if src in out:
             shape = tuple(out[src].shape[1:])
         else:
-            shape = tuple(encoders.shapes.get(f"nr:{src}") or encoders.get(name).outputs[output])
+            shape = tuple(known.get(key) or pool.get(name).outputs[output])
         if not all(shape):
             raise SpomError(f"NR source {src}: no narrative to embed and its size is unknown")
-        full[f"nr:{src}"] = torch.zeros(len(texts), *shape)
+        full[key] = torch.zeros(len(texts), *shape)
         if src in out:
-            full[f"nr:{src}"][present] = out[src]
+            full[key][present] = out[src]
     return full
 
 
-def build_features(encoders: Encoders, instructions: list[str], befores: list, afters: list,
+def _layout(pool: BackbonePool, before: dict, texts: dict) -> TokenLayout:
+    """The table's token layout: shapes as the features have them; a fine-tuned backbone's slots
+    as its outputs will be, pooled."""
+    k = pool.rep.grid_pool
+
+    def shape_of(slot, source):
+        key = slot_key(slot, source)
+        if slot == "language":
+            return tuple(texts[key].shape[1:])
+        if key in before:
+            return tuple(before[key].shape[1:])
+        name, output = split_source(source)
+        tokens, dim = pool.get(name).outputs[output]
+        return pooled_tokens(tokens, output, k), dim
+
+    return TokenLayout.build(pool.rep, shape_of, pool.fine_tuned)
+
+
+def build_features(pool: BackbonePool, instructions: list[str], befores: list, afters: list,
                    labels: list | None = None, narratives: list[tuple[str | None, str | None]] | None = None,
                    cache: FeatureCache | None = None, progress: bool = True,
                    missing_ok: bool = False) -> FeatureTable:
     """befores/afters: image paths, PIL images or arrays. narratives: (before, after) texts per
     sample, needed when the representation has NR sources and no narrator; missing_ok: a None
     text is a recorded narrator failure (zero NR features), not an error."""
-    rep = encoders.rep
+    rep = pool.rep
     for i, text in enumerate(instructions):
         if not isinstance(text, str) or not text.strip():
             raise SpomError(f"instruction {i}: empty or whitespace-only instruction")
-    before = _image_sources(encoders, befores, cache, progress, "before")
-    after = _image_sources(encoders, afters, cache, progress, "after")
+    before = _image_slots(pool, befores, cache, progress, "before")
+    after = _image_slots(pool, afters, cache, progress, "after")
     missing = 0
     if rep.nr:
-        tb, ta = _narratives(encoders, instructions, befores, afters, narratives, cache, progress, missing_ok)
+        tb, ta = _narratives(pool, instructions, befores, afters, narratives, cache, progress, missing_ok)
         missing = sum(t is None for t in tb + ta)
-        before.update(_nr_sources(encoders, tb, cache, progress))
-        after.update(_nr_sources(encoders, ta, cache, progress))
+        before.update(_nr_slots(pool, tb, cache, progress))
+        after.update(_nr_slots(pool, ta, cache, progress))
     distinct = list(dict.fromkeys(instructions))
     index = {t: i for i, t in enumerate(distinct)}
-    texts, mask = _text_sources(encoders, distinct, rep.language, cache, progress)
+    texts, mask = _text_sources(pool, distinct, rep.language, cache, progress)
     y = None if labels is None else torch.tensor([int(bool(v)) for v in labels], dtype=torch.long)
     return FeatureTable(before, after, texts, mask, distinct,
-                        torch.tensor([index[t] for t in instructions], dtype=torch.long), y, missing)
+                        torch.tensor([index[t] for t in instructions], dtype=torch.long), y,
+                        _layout(pool, before, texts), missing)
 
 
-def episode_features(encoders: Encoders, episodes, cache=None, progress=True) -> FeatureTable:
+def episode_features(pool: BackbonePool, episodes, cache=None, progress=True) -> FeatureTable:
     """With NR and no narrator, every episode must carry both narrative fields; a null one is a
     narrator failure recorded by `spom narrate` (narrative missing). A configured narrator
     narrates every image itself (cached), so train and predict see the same narrator's text."""
     narratives = None
-    if encoders.rep.nr and not encoders.rep.narrator:
+    if pool.rep.nr and not pool.rep.narrator:
         for e in episodes:
             if "narrative_before" not in e.extra or "narrative_after" not in e.extra:
                 raise SpomError(f"{e.id}: no narrative_before / narrative_after, which this model's NR "
                                 "needs (run `spom narrate`, or configure a narrator)")
         narratives = [(e.extra["narrative_before"], e.extra["narrative_after"]) for e in episodes]
     labels = [e.label for e in episodes]
-    return build_features(encoders, [e.instruction for e in episodes], [e.before for e in episodes],
+    return build_features(pool, [e.instruction for e in episodes], [e.before for e in episodes],
                           [e.after for e in episodes], None if None in labels else labels,
                           narratives, cache, progress, missing_ok=True)

@@ -1,0 +1,33 @@
+"""The `spom` command. Each subcommand registers its own arguments next to its handler
+(cli/<command>.py); problems the user can fix print one line and exit with code 2."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from spom.errors import SpomError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from spom.cli import data, demo, evaluate, narrate, predict, push, train
+
+    p = argparse.ArgumentParser(prog="spom", description="Success prediction for robot manipulation "
+                                "(Contrastive λ-Repformer).")
+    sub = p.add_subparsers(dest="command", required=True)
+    for command in (data, train, evaluate, predict, narrate, demo, push):
+        command.register(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except SpomError as e:
+        print(f"spom: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("spom: interrupted", file=sys.stderr)
+        return 130
+    return 0

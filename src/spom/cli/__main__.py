@@ -1,0 +1,5 @@
+import sys
+
+from spom.cli import main
+
+sys.exit(main())

@@ -1,0 +1,92 @@
+"""`spom data metaworld | rt1 | lerobot | import`: build success-prediction datasets (spom.data)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def register(sub) -> None:
+    data = sub.add_parser("data", help="build datasets").add_subparsers(dest="source", required=True)
+    mw = data.add_parser("metaworld", help="SP-MW: success prediction data from Meta-World rollouts")
+    mw.add_argument("--out", required=True)
+    mw.add_argument("--episodes", type=int, default=200)
+    mw.add_argument("--tasks", nargs="+", default=None)
+    mw.add_argument("--camera", nargs="+", default=["corner"],
+                    help="one or more cameras; with several, each episode uses one of them")
+    mw.add_argument("--size", type=int, default=224)
+    mw.add_argument("--seed", type=int, default=0)
+    mw.add_argument("--workers", type=int, default=2)
+    mw.add_argument("--frames", type=int, default=16, help="video frames per test episode")
+    mw.set_defaults(func=metaworld)
+
+    rt = data.add_parser("rt1", help="SP-RT-1 from RT-1 (fractal20220817_data), RLDS or LeRobot")
+    _recipe_args(rt)
+    rt.add_argument("--format", choices=["rlds", "lerobot"], default="rlds")
+    rt.add_argument("--split", default="train", help="RLDS split to read")
+    rt.add_argument("--camera", default="observation.images.image", help="LeRobot camera key")
+    rt.set_defaults(func=rt1)
+
+    lr = data.add_parser("lerobot", help="success prediction data from any LeRobot dataset")
+    _recipe_args(lr)
+    lr.add_argument("--camera", required=True, help="camera key, e.g. observation.images.top")
+    lr.set_defaults(func=lerobot)
+
+    im = data.add_parser("import", help="your own data from a CSV / JSON-lines manifest")
+    im.add_argument("--manifest", required=True)
+    im.add_argument("--out", required=True)
+    im.add_argument("--link", action="store_true", help="symlink images instead of copying")
+    im.add_argument("--split", default="test", help="split of rows without one")
+    im.set_defaults(func=manifest)
+
+
+def _recipe_args(q) -> None:  # the SP-RT-1 recipe (spom.data.recipe)
+    q.add_argument("--source", required=True)
+    q.add_argument("--out", required=True)
+    q.add_argument("--success-column", default=None,
+                   help="frame column (value at the last frame) or episode field giving success")
+    q.add_argument("--cleansing", default=None, help="file listing source episodes whose negative label is wrong")
+    q.add_argument("--max-episodes", type=int, default=None)
+    q.add_argument("--max-positives", type=int, default=None)
+    q.add_argument("--split-sizes", type=int, nargs=3, default=[11915, 1000, 1000],
+                   metavar=("TRAIN", "VALID", "TEST"), help="proportions, scaled to the total")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--frames", type=int, default=0, help="evenly spaced video frames per episode")
+
+
+def _recipe_config(a):
+    from spom.data.recipe import RecipeConfig
+
+    return RecipeConfig(seed=a.seed, max_episodes=a.max_episodes, max_positives=a.max_positives,
+                        split_sizes=tuple(a.split_sizes), frames=a.frames, cleansing=a.cleansing)
+
+
+def _wrote(out) -> None:
+    print(f"wrote {out} (card: {Path(out) / 'card.json'})")
+
+
+def metaworld(a) -> None:
+    from spom.data.metaworld import build_metaworld
+
+    _wrote(build_metaworld(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size,
+                           seed=a.seed, workers=a.workers, frames=a.frames))
+
+
+def rt1(a) -> None:
+    from spom.data.rt1 import build_rt1
+
+    _wrote(build_rt1(a.source, a.out, a.format, _recipe_config(a), split=a.split, camera=a.camera,
+                     success_column=a.success_column))
+
+
+def lerobot(a) -> None:
+    from spom.data.lerobot import LeRobotSource
+    from spom.data.recipe import build
+
+    source = LeRobotSource(a.source, camera=a.camera, success=a.success_column)
+    _wrote(build(source, a.out, _recipe_config(a), Path(a.source).resolve().name))
+
+
+def manifest(a) -> None:
+    from spom.data.manifest import import_manifest
+
+    _wrote(import_manifest(a.manifest, a.out, link=a.link, default_split=a.split))

@@ -1,0 +1,18 @@
+"""`spom demo`: the main job on the embedded default (spom.demo)."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    de = sub.add_parser("demo", help="the main job: build SP-MW, train, evaluate, predict")
+    de.add_argument("--out", default="runs/demo")
+    de.add_argument("--episodes", type=int, default=None)
+    de.add_argument("--seeds", type=int, nargs="+", default=None)
+    de.add_argument("--epochs", type=int, default=None)
+    de.set_defaults(func=run)
+
+
+def run(a) -> None:
+    from spom.demo import run_demo
+
+    run_demo(a.out, episodes=a.episodes, seeds=a.seeds, epochs=a.epochs)

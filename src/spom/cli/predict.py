@@ -1,0 +1,33 @@
+"""`spom predict`: P(success) for one instruction and image pair."""
+
+from __future__ import annotations
+
+import json
+
+from spom.errors import SpomError
+
+
+def register(sub) -> None:
+    pr = sub.add_parser("predict", help="P(success) for one instruction and image pair")
+    pr.add_argument("--checkpoint", required=True, help="checkpoint or run folder, or a Hugging Face repo id")
+    pr.add_argument("--instruction", required=True)
+    pr.add_argument("--before", required=True)
+    pr.add_argument("--after", required=True)
+    pr.add_argument("--narrative-before", default=None)
+    pr.add_argument("--narrative-after", default=None)
+    pr.add_argument("--json", action="store_true")
+    pr.set_defaults(func=run)
+
+
+def run(a) -> None:
+    from spom.predict import Predictor
+
+    if not a.instruction.strip():
+        raise SpomError("--instruction: empty or whitespace-only instruction")
+    pred = Predictor.load(a.checkpoint)
+    p = pred.predict(a.instruction, a.before, a.after, a.narrative_before, a.narrative_after)
+    if a.json:
+        print(json.dumps({"p_success": p, "success": p >= pred.threshold, "threshold": pred.threshold,
+                          "representations": pred.representations}))
+    else:
+        print(f"{p:.4f}")

@@ -1,0 +1,82 @@
+"""`spom train`: features once through the cache, one model per seed, the best on validation kept.
+
+The preset is a built-in name or a TOML file; `--set section.field=value` changes any config
+field. A few fields have their own flags, kept for the paper's ablations (ALIASES).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from spom.cli.common import cache_dir, dataset_args, read_data, split_csv
+from spom.errors import SpomError
+
+# flag → the config field it sets (the same as --set field=value)
+ALIASES = {"epochs": "train.epochs", "attention": "decoder.attention", "backbone_lr": "train.backbone_lr"}
+
+
+def register(sub) -> None:
+    tr = sub.add_parser("train", help="train on cached frozen features (or fine-tune with --unfreeze)")
+    dataset_args(tr)
+    tr.add_argument("--out", required=True)
+    preset_args(tr)
+    tr.add_argument("--seeds", type=int, nargs="+", default=[0])
+    tr.add_argument("--slots", default=None, help="ablation: keep only these of sr,ar,nr (e.g. sr,ar)")
+    tr.add_argument("--sr", default=None, help="ablation: the SR sources, e.g. clip-rn101:grid,vit-b16-in21k:cls")
+    tr.add_argument("--unfreeze", nargs="*", default=None, metavar="BACKBONE",
+                    help="fine-tune these image backbones end to end (none named: all); slow, no feature cache")
+    tr.add_argument("--epochs", type=int, default=None, help="= --set train.epochs=N")
+    tr.add_argument("--attention", choices=["cross", "self"], default=None,
+                    help="= --set decoder.attention=...; 'self' is the paper's ablation")
+    tr.add_argument("--backbone-lr", type=float, default=None,
+                    help="= --set train.backbone_lr=...; learning rate of unfrozen backbones")
+    tr.set_defaults(func=run)
+
+
+def preset_args(q) -> None:
+    q.add_argument("--preset", default="offline",
+                   help="a built-in preset (offline, paper, paper-offline, dinov2-small-siglip) or a .toml file")
+    q.add_argument("--set", dest="settings", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="change one config field, e.g. --set decoder.d_model=256 --set train.lr=1e-4 (repeatable)")
+
+
+def chosen_preset(a):
+    """--preset, then ablations, then --unfreeze, then --set and its alias flags, in that order."""
+    from spom.presets import ablate, apply_settings, get_preset
+
+    preset = get_preset(a.preset)
+    if a.slots is not None or a.sr is not None:
+        preset = ablate(preset, split_csv(a.slots), split_csv(a.sr))
+    if a.backbone_lr is not None and a.unfreeze is None:
+        raise SpomError("--backbone-lr: only with --unfreeze (frozen backbones are not trained)")
+    if a.unfreeze is not None:  # named backbones, or every image backbone of the representation
+        names = a.unfreeze or preset.representation.image_backbones()
+        if not names:
+            raise SpomError("--unfreeze: this representation has no image backbone")
+        preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, unfreeze=list(names)))
+    aliased = [f"{field}={getattr(a, flag)}" for flag, field in ALIASES.items() if getattr(a, flag) is not None]
+    try:
+        return apply_settings(preset, aliased + a.settings)
+    except SpomError as e:  # name the flag the user typed
+        for flag, field in ALIASES.items():
+            if getattr(a, flag) is not None and f"'{field}'" in str(e):
+                raise SpomError(str(e).replace("--set: ", f"--{flag.replace('_', '-')}: ")) from None
+        raise
+
+
+def run(a) -> None:
+    from spom.experiment import train_run
+    from spom.metrics import format_mean_std
+
+    preset = chosen_preset(a)
+    ds = read_data(a)
+    summary = train_run(ds, a.out, preset, seeds=a.seeds, cache_dir=cache_dir(a))
+    m = summary["models"]["contrastive"]
+    line = f"valid accuracy {format_mean_std(m['valid_accuracy'])}"
+    if "test_accuracy" in m:
+        line += f", test accuracy {format_mean_std(m['test_accuracy'])} over seeds {a.seeds}"
+    print(line)
+    print(f"representations used: {json.dumps(summary['representations'])}")
+    print(f"checkpoint: {Path(a.out) / 'checkpoint'} (seed {m['selected_seed']}, best validation)")

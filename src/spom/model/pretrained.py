@@ -1,0 +1,218 @@
+"""A trained model saves itself and loads back, from a folder or the Hugging Face Hub.
+
+A checkpoint is a folder in the Hugging Face convention:
+
+    config.json        format + version, the preset (representation, decoder, train), the token
+                       layout, backbone ids, dataset fingerprint, calibration, metrics
+    model.safetensors  the weights (with fine-tuned backbones, theirs too)
+    README.md          the model card, generated: representations, data, metrics, licence
+
+It alone rebuilds the model. Format 1 (spom 0.1.0 before the token layout was stored) still
+loads: its layout is read from the shapes it recorded, in their order.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+import torch.nn as nn
+from safetensors.torch import load_file, save_file
+
+from spom.atomic import atomic_write_json, replace_dir
+from spom.errors import SpomError
+from spom.representation.config import RepresentationConfig
+from spom.representation.layout import TokenLayout
+from spom.version import __version__
+
+FORMAT = "spom-checkpoint"
+FORMAT_VERSION = 2  # 2: the token layout is stored; 1: only the shapes
+READABLE = (1, 2)
+_REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
+
+
+class PretrainedModel(nn.Module):
+    """save_pretrained / from_pretrained / push_to_hub for a model with `cfg` and `layout`.
+    `config` holds what the checkpoint recorded (preset, calibration, metrics, ...)."""
+
+    config_class: type  # the decoder config dataclass, set by the subclass
+    config: dict = {}
+
+    def save_pretrained(self, folder, preset: dict, meta: dict) -> Path:
+        """Write the checkpoint folder atomically (temp folder, then rename). preset: the
+        Preset's dict; meta: backbones, dataset, temperature, threshold, metrics, history."""
+        folder = Path(folder)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+        rep = RepresentationConfig(**preset["representation"])
+        config = {"format": FORMAT, "format_version": FORMAT_VERSION, "spom_version": __version__,
+                  "preset": preset, "layout": self.layout.to_dict(),
+                  "representations": rep.used(self.layout.fine_tuned), **meta}
+        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp / "model.safetensors"))
+        atomic_write_json(tmp / "config.json", config)
+        (tmp / "README.md").write_text(model_card(config), encoding="utf-8")
+        replace_dir(tmp, folder)
+        self.config = config
+        return folder
+
+    @classmethod
+    def from_pretrained(cls, path):
+        """A checkpoint folder, a file in it, a run folder holding `checkpoint/`, or a Hub repo id."""
+        folder = resolve(path)
+        config = read_config(folder)
+        weights = folder / "model.safetensors"
+        if not weights.is_file():
+            raise SpomError(f"{weights}: missing checkpoint file")
+        where = folder / "config.json"
+        try:
+            decoder = cls.config_class(**config["preset"]["decoder"])
+            rep = RepresentationConfig(**config["preset"]["representation"])
+            if config["format_version"] == 1:  # fine-tuning was a training option then
+                tuned = list(config["preset"]["train"].get("unfreeze", []))
+                layout = TokenLayout.from_shapes(config["image_shapes"], config["text_shapes"], rep, tuned)
+            else:
+                layout = TokenLayout.from_dict(config["layout"])
+        except (KeyError, TypeError) as e:
+            raise SpomError(f"{where}: incomplete checkpoint config (field {e})") from None
+        except SpomError as e:
+            raise SpomError(f"{where}: {e}") from None
+        from spom.encoders.registry import create_backbone
+
+        model = cls(decoder, layout, {n: create_backbone(n) for n in layout.fine_tuned})
+        try:
+            state = load_file(str(weights))
+            if config["format_version"] == 1 and layout.fine_tuned:  # was FineTuned(decoder, nets)
+                state = {k[len("decoder."):] if k.startswith("decoder.") else k: v for k, v in state.items()}
+            model.load_state_dict(state)
+        except Exception as e:  # safetensors and torch raise several types for bad files
+            raise SpomError(f"{weights}: weights do not match the checkpoint config ({str(e).splitlines()[0]})") from None
+        model.config = config
+        return model.eval()
+
+    def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
+        """Upload this model (saved as a checkpoint folder, with its card) to the Hub."""
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = self.save_pretrained(Path(tmp) / "checkpoint", self.config["preset"],
+                                          {k: v for k, v in self.config.items() if k not in _WRITTEN})
+            return push_folder(folder, repo_id, private, token)
+
+
+_WRITTEN = ("format", "format_version", "spom_version", "preset", "layout", "representations")
+
+
+def read_config(folder: Path) -> dict:
+    path = folder / "config.json"
+    if not path.is_file():
+        raise SpomError(f"{path}: missing checkpoint file")
+    try:
+        config = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SpomError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        raise SpomError(f"{path}: not a spom checkpoint (no format '{FORMAT}')")
+    if config.get("format_version") not in READABLE:
+        raise SpomError(f"{path}: checkpoint format version {config.get('format_version')} "
+                        f"(written by spom {config.get('spom_version')}); this spom "
+                        f"{__version__} reads versions {', '.join(map(str, READABLE))}")
+    return config
+
+
+def resolve(path) -> Path:
+    """The checkpoint folder for a folder, a file inside it, a run folder holding `checkpoint/`,
+    or a Hugging Face Hub repo id ("user/repo", through the hub cache; HF_HUB_OFFLINE honoured)."""
+    p = Path(path)
+    if p.is_file():
+        p = p.parent
+    if (p / "checkpoint").is_dir() and not (p / "config.json").exists():
+        p = p / "checkpoint"
+    if p.exists():
+        return p
+    if _REPO_ID.match(str(path)):
+        return _download(str(path))
+    raise SpomError(f"{path}: checkpoint not found")
+
+
+def _download(repo_id: str) -> Path:
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError, RepositoryNotFoundError
+
+    try:
+        return Path(snapshot_download(repo_id, allow_patterns=["config.json", "model.safetensors", "README.md"]))
+    except LocalEntryNotFoundError:
+        raise SpomError(f"{repo_id}: checkpoint not found (no such folder, and not in the Hugging Face "
+                        "cache while offline)") from None
+    except RepositoryNotFoundError:
+        raise SpomError(f"{repo_id}: checkpoint not found (no such folder or Hugging Face repo)") from None
+    except (HfHubHTTPError, OSError) as e:
+        raise SpomError(f"{repo_id}: could not be downloaded ({str(e).splitlines()[0]})") from None
+
+
+def push_folder(folder, repo_id: str, private: bool = False, token: str | None = None) -> str:
+    """Upload a checkpoint folder to the Hub (model card written first if missing); returns
+    the commit URL."""
+    from huggingface_hub import HfApi
+    from huggingface_hub.errors import HfHubHTTPError
+
+    folder = resolve(folder)
+    config = read_config(folder)
+    if not _REPO_ID.match(repo_id):
+        raise SpomError(f"--repo {repo_id!r}: expected a Hugging Face repo id 'user/name'")
+    with tempfile.TemporaryDirectory() as tmp:
+        staged = Path(tmp) / "checkpoint"
+        shutil.copytree(folder, staged)
+        if not (staged / "README.md").exists():  # a format-1 checkpoint has no card
+            (staged / "README.md").write_text(model_card(config), encoding="utf-8")
+        api = HfApi(token=token)
+        try:
+            api.create_repo(repo_id, private=private, exist_ok=True)
+            info = api.upload_folder(repo_id=repo_id, folder_path=staged,
+                                     commit_message=f"spom {config.get('spom_version')} checkpoint")
+        except (HfHubHTTPError, OSError) as e:
+            raise SpomError(f"{repo_id}: upload failed ({str(e).splitlines()[0]})") from None
+    return str(getattr(info, "commit_url", info))
+
+
+def model_card(config: dict) -> str:
+    """The README.md of a checkpoint: Hub metadata, what it reads, what it was trained and
+    measured on."""
+    used = config.get("representations", {})
+    metrics = config.get("metrics", {})
+    test = metrics.get("test", {})
+    lines = ["---", "library_name: spom", "license: mit",
+             "tags:", "- robotics", "- success-detection", "- lambda-repformer", "---", "",
+             f"# spom success detector ({config['preset']['name']})", "",
+             "Predicts P(success) of a robot manipulation from an instruction and an image before "
+             "and after it: Contrastive λ-Repformer (Goko, Kambara et al., CoRL 2024), trained with "
+             f"spom {config.get('spom_version')}.", "",
+             "```python", "import spom", "", 'model = spom.load("<this repo id or folder>")',
+             'p = model.predict("open the drawer", "before.jpg", "after.jpg")', "```", "",
+             "## Representations", "", "| slot | sources |", "|---|---|"]
+    for slot in ("SR", "AR", "NR", "language", "narrator", "fine_tuned"):
+        if slot in used:
+            value = used[slot]
+            lines.append(f"| {slot} | {', '.join(value) if isinstance(value, list) else value or 'none'} |")
+    lines += ["", "Backbones (weights + preprocessing): "
+              + ", ".join(f"`{v}`" for v in config.get("backbones", {}).values()), ""]
+    dataset = config.get("dataset", {})
+    if dataset:
+        lines += ["## Training data", "", f"`{Path(dataset.get('root', '?')).name}` "
+                  f"(fingerprint `{dataset.get('fingerprint', '?')}`), seed {metrics.get('seed', '?')}, "
+                  f"best validation accuracy {_num(metrics.get('valid_accuracy'))} at epoch "
+                  f"{metrics.get('best_epoch', '?')}.", ""]
+    if test:
+        lines += ["## Evaluation (test split)", "", "| metric | value |", "|---|---|"]
+        lines += [f"| {k} | {_num(test.get(k))} |" for k in ("accuracy", "balanced_accuracy", "f1", "auroc",
+                                                             "ece", "brier", "n") if k in test]
+        lines.append("")
+    lines += [f"Calibration: temperature {_num(config.get('temperature'))}, threshold "
+              f"{_num(config.get('threshold'))}.", "",
+              "## Licence", "", "The spom code is MIT-licensed. These weights were trained on features "
+              "of the backbones above, which carry their own licences.", ""]
+    return "\n".join(lines)
+
+
+def _num(v) -> str:
+    return f"{v:.4f}" if isinstance(v, float) else str(v if v is not None else "n/a")

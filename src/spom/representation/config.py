@@ -1,0 +1,89 @@
+"""Which backbone outputs fill the λ-representation's slots, and the instruction's tokens.
+
+A source is "<backbone>:<output>", e.g. "efficientnet-lite0:grid". Each image becomes the token
+sequence [SR sources…, AR sources…, NR sources…] (the order of layout.py); NR sources embed the
+image's narrative text (episode fields `narrative_before` / `narrative_after`), so they are used
+only when a dataset carries narratives or a `narrator` is configured (docs/paper.md).
+
+`narrator` (e.g. "hf:Salesforce/instructblip-vicuna-7b", "openai:gpt-4o", see spom.narration)
+describes every image at train and predict time, through the narrative cache; without one,
+narratives come from the dataset (`spom narrate` writes them) and, at predict time, from the
+caller. An image whose narration failed has "narrative missing": its NR features are zero.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+from spom.errors import SpomError
+
+SLOTS = ("sr", "ar", "nr")
+
+
+def split_source(source: str) -> tuple[str, str]:
+    """"hf-vit:/models/vit:cls" → ("hf-vit:/models/vit", "cls")."""
+    backbone, _, output = source.rpartition(":")
+    return backbone, output
+
+
+def is_source(value) -> bool:
+    if not isinstance(value, str):
+        return False
+    backbone, output = split_source(value)
+    return bool(backbone) and bool(output)
+
+
+@dataclass
+class RepresentationConfig:
+    sr: list[str] = field(default_factory=lambda: ["efficientnet-lite0:pooled", "efficientnet-lite0:grid"])
+    ar: list[str] = field(default_factory=list)  # no CLIP-like weights ship on PyPI (docs/backbones.md)
+    nr: list[str] = field(default_factory=lambda: ["minilm-l6:pooled"])
+    language: list[str] = field(default_factory=lambda: ["minilm-l6:tokens", "minilm-l6:pooled"])
+    # k×k average pooling of grid sources (14×14 → 7×7 at k=2): the decoder's cost grows with
+    # tokens squared, and 2 CPU cores cannot afford 196 grid tokens per image.
+    grid_pool: int = 2
+    narrator: str | None = None
+
+    def __post_init__(self):
+        for slot in (*SLOTS, "language"):
+            sources = getattr(self, slot)
+            if not isinstance(sources, list) or not all(is_source(s) for s in sources):
+                raise SpomError(f'representation.{slot}: expected a list of "<backbone>:<output>" '
+                                f"strings (got {sources!r})")
+        image = self.sr + self.ar
+        twice = sorted({s for s in image if image.count(s) > 1} | {s for s in self.nr if self.nr.count(s) > 1})
+        if twice:
+            raise SpomError(f"representation: source {twice[0]!r} is listed twice")
+        if isinstance(self.grid_pool, bool) or not isinstance(self.grid_pool, int) or self.grid_pool < 1:
+            raise SpomError(f"representation.grid_pool: expected an integer of at least 1 (got {self.grid_pool!r})")
+        if self.narrator is not None and (not isinstance(self.narrator, str) or not self.narrator):
+            raise SpomError(f"representation.narrator: expected a narrator name (got {self.narrator!r})")
+
+    def image_sources(self) -> list[str]:
+        return self.sr + self.ar
+
+    def image_backbones(self) -> list[str]:
+        return _unique(split_source(s)[0] for s in self.image_sources())
+
+    def text_backbones(self) -> list[str]:
+        return _unique(split_source(s)[0] for s in self.language + self.nr)
+
+    def without_nr(self) -> "RepresentationConfig":
+        return replace(self, nr=[], narrator=None)
+
+    def used(self, fine_tuned=()) -> dict:
+        """What a model really used, for predict/eval outputs."""
+        used = {"SR": list(self.sr), "AR": list(self.ar), "NR": list(self.nr),
+                "language": list(self.language)}
+        if self.narrator:
+            used["narrator"] = self.narrator
+        if fine_tuned:
+            used["fine_tuned"] = list(fine_tuned)
+        return used
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _unique(xs) -> list[str]:
+    return list(dict.fromkeys(xs))
