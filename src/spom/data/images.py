@@ -78,6 +78,17 @@ def load_rgb(image, name: str | None = None) -> np.ndarray:
         raise SpomError(f"{name}: not a readable image ({e})") from None
 
 
+def image_error(path: Path) -> str | None:
+    """None when the image file verifies (header and structure, without decoding), else the
+    name of PIL's error."""
+    try:
+        with Image.open(path) as img:
+            img.verify()
+    except Exception as e:  # PIL raises many types for corrupt files
+        return type(e).__name__
+    return None
+
+
 def check_encoded(data: bytes, name: str) -> bytes:
     """JPEG or PNG bytes that decode (stored as they are), or SpomError naming the image."""
     import io

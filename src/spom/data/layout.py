@@ -7,18 +7,16 @@ An episode folder may also hold a frames/ subfolder (evenly spaced video frames)
 
 from __future__ import annotations
 
-import json
 import re
 import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from PIL import Image
-
 from spom.atomic import atomic_write_json, replace_dir
 from spom.data.episode import Episode
-from spom.data.images import is_image_file, save_jpeg
+from spom.data.images import image_error, is_image_file, save_jpeg
+from spom.data.io import read_json
 from spom.errors import SpomError
 
 SPLITS = ("train", "valid", "test")
@@ -47,22 +45,10 @@ class Dataset:
 
 
 def _read_info(path: Path) -> dict:
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SpomError(f"{path}: not valid JSON ({e})") from None
+    info = read_json(path)
     if not isinstance(info, dict):
         raise SpomError(f"{path}: expected an object mapping episode names to entries")
     return info
-
-
-def _check_image(path: Path) -> str | None:
-    try:
-        with Image.open(path) as img:
-            img.verify()
-    except Exception as e:  # PIL raises many types for corrupt files
-        return f"unreadable image {path.name} ({type(e).__name__})"
-    return None
 
 
 def _load_episode(name: str, folder: Path, entry, split: str) -> tuple[Episode | None, str | None]:
@@ -78,9 +64,9 @@ def _load_episode(name: str, folder: Path, entry, split: str) -> tuple[Episode |
     if len(images) != 2:
         return None, f"not exactly two images ({len(images)})"
     for p in images:
-        bad = _check_image(p)
-        if bad:
-            return None, bad
+        why = image_error(p)
+        if why:
+            return None, f"unreadable image {p.name} ({why})"
     frames_dir = folder / "frames"
     frames = sorted(p for p in frames_dir.iterdir() if is_image_file(p)) if frames_dir.is_dir() else []
     extra = {k: v for k, v in entry.items() if k not in ("description", "succeeded")}

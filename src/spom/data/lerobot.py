@@ -16,12 +16,12 @@ each one's timestamp); image-typed cameras (frames as PNG bytes in the parquet) 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from spom.data.images import check_encoded
+from spom.data.io import read_json, read_jsonl
 from spom.data.recipe import SourceEpisode
 from spom.errors import SpomError
 
@@ -39,28 +39,6 @@ def _need(module: str):
     except ImportError:
         raise SpomError(f"reading LeRobot datasets needs '{module.split('.')[0]}': "
                         "pip install 'spom[robot]'") from None
-
-
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SpomError(f"{path}: not valid JSON ({e})") from None
-
-
-def _read_jsonl(path: Path) -> list[dict]:
-    rows = []
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise SpomError(f"{path}: cannot read ({e})") from None
-    for n, line in enumerate(lines, 1):
-        if line.strip():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as e:
-                raise SpomError(f"{path} line {n}: not valid JSON ({e.msg})") from None
-    return rows
 
 
 def _read_parquet(path: Path, columns=None):
@@ -94,7 +72,7 @@ class LeRobotSource:
         info_path = root / "meta" / "info.json"
         if not info_path.is_file():
             raise SpomError(f"{root}: no meta/info.json (not a LeRobot dataset folder)")
-        self.info = info = _read_json(info_path)
+        self.info = info = read_json(info_path)
         self.version = str(info.get("codebase_version", ""))
         if not self.version.startswith(("v2", "v3")):
             raise SpomError(f"{info_path}: codebase_version {self.version!r} is not supported "
@@ -129,7 +107,7 @@ class LeRobotSource:
             return {int(i): str(t) for i, t in zip(table["task_index"], table[text_col])}
         if (meta / "tasks.jsonl").is_file():
             try:
-                return {int(r["task_index"]): str(r["task"]) for r in _read_jsonl(meta / "tasks.jsonl")}
+                return {int(r["task_index"]): str(r["task"]) for r in read_jsonl(meta / "tasks.jsonl")}
             except (KeyError, TypeError, ValueError):
                 raise SpomError(f"{meta / 'tasks.jsonl'}: each line needs task_index and task") from None
         raise SpomError(f"{meta}: no tasks table (tasks.parquet or tasks.jsonl)")
@@ -149,7 +127,7 @@ class LeRobotSource:
             path = meta / "episodes.jsonl"
             if not path.is_file():
                 raise SpomError(f"{meta}: no episodes.jsonl")
-            rows = _read_jsonl(path)
+            rows = read_jsonl(path)
         for r in rows:
             if "episode_index" not in r:
                 raise SpomError(f"{meta}: an episode entry has no episode_index ({sorted(r)[:6]})")

@@ -16,11 +16,11 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from PIL import Image
 from tqdm import tqdm
 
 from spom.data.card import CARD_NAME, write_card
-from spom.data.images import IMAGE_SUFFIXES
+from spom.data.images import IMAGE_SUFFIXES, image_error
+from spom.data.io import parse_jsonl
 from spom.data.layout import SPLITS, DatasetWriter
 from spom.errors import SpomError
 
@@ -58,13 +58,7 @@ def _records(path: Path):
     except (OSError, UnicodeDecodeError) as e:
         raise SpomError(f"{path}: cannot read manifest ({e})") from None
     if path.suffix.lower() == ".jsonl":
-        for n, line in enumerate(text.splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError as e:
-                raise SpomError(f"{path} line {n}: not valid JSON ({e.msg})") from None
+        for n, rec in parse_jsonl(text, path):
             if not isinstance(rec, dict):
                 raise SpomError(f"{path} line {n}: expected a JSON object")
             yield n, rec
@@ -91,11 +85,9 @@ def _image(value, base: Path, where: str) -> Path:
         raise SpomError(f"{where}: image file not found: {p}")
     if p.suffix.lower() not in IMAGE_SUFFIXES:
         raise SpomError(f"{where}: {p.name} is not an image file ({', '.join(sorted(IMAGE_SUFFIXES))})")
-    try:
-        with Image.open(p) as img:
-            img.verify()
-    except Exception as e:  # PIL raises many types for corrupt files
-        raise SpomError(f"{where}: {p} is not a readable image ({type(e).__name__})") from None
+    why = image_error(p)
+    if why:
+        raise SpomError(f"{where}: {p} is not a readable image ({why})")
     return p
 
 

@@ -12,11 +12,11 @@ as int64).
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
 from spom.data.images import check_encoded
+from spom.data.io import read_json
 from spom.data.recipe import SourceEpisode
 from spom.data.tfrecord import Example, read_record_at
 from spom.errors import SpomError
@@ -28,13 +28,6 @@ INSTRUCTION_FALLBACKS = (INSTRUCTION, "steps/language_instruction")
 REWARD = "steps/reward"
 IS_FIRST, IS_LAST, IS_TERMINAL = "steps/is_first", "steps/is_last", "steps/is_terminal"
 _SHARD = re.compile(r"^(?P<name>.+)-(?P<split>[^-.]+)\.tfrecord-(?P<i>\d{5})-of-(?P<n>\d{5})$")
-
-
-def _read_json(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SpomError(f"{path}: not valid JSON ({e})") from None
 
 
 def declared_features(schema: dict, prefix: str = "") -> dict[str, dict]:
@@ -78,7 +71,7 @@ class RLDSSource:
 
     def _dataset_info(self) -> dict:
         path = self.root / "dataset_info.json"
-        info = _read_json(path) if path.is_file() else {}
+        info = read_json(path) if path.is_file() else {}
         lengths = None
         for s in info.get("splits", []):
             if s.get("name") == self.split and "shardLengths" in s:
@@ -92,7 +85,7 @@ class RLDSSource:
         path = self.root / "features.json"
         if not path.is_file():
             return  # the records themselves are checked as they are read
-        declared = declared_features(_read_json(path))
+        declared = declared_features(read_json(path))
         for key in (self.image_key, REWARD, IS_FIRST, IS_LAST):
             if key not in declared:
                 raise SpomError(f"{path}: no feature '{key}' (declared: "
