@@ -12,16 +12,15 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
-from spom.data.card import CARD_NAME, write_card
+from spom.data.build import resumable_build
 from spom.data.images import IMAGE_SUFFIXES, image_error
 from spom.data.io import parse_jsonl
-from spom.data.layout import SPLITS, DatasetWriter
+from spom.data.layout import SPLITS
 from spom.errors import SpomError
 
 REQUIRED = ("instruction", "before", "after")
@@ -129,25 +128,12 @@ def import_manifest(manifest, out, link: bool = False, default_split: str = "tes
     build = {"manifest": str(manifest.resolve()),
              "sha256": hashlib.sha256(manifest.read_bytes()).hexdigest(), "link": link,
              "default_split": default_split}
-    writer = DatasetWriter(out, link=link)
-    try:
-        previous = json.loads((out / CARD_NAME).read_text()).get("build")
-    except (OSError, ValueError, AttributeError):
-        previous = None
-    if writer.info and previous != build:
-        raise SpomError(f"{out}: holds another import (other manifest, contents or options); "
-                        "use another --out folder")
     card = {"name": manifest.stem, "source": "manifest", "build": build}
-    writer.flush()
-    write_card(out, card)
-    try:
+    with resumable_build(out, card, "holds another import (other manifest, contents or options); "
+                         "use another --out folder", link=link) as writer:
         for i, r in enumerate(tqdm(rows, desc="import", unit="episode", disable=not progress)):
             name = f"episode{i}"
-            if writer.has(name):
-                continue
-            writer.write(name, r.split, r.instruction, r.before, r.after, r.label,
-                         {**r.extra, "manifest_line": r.line})
-    finally:
-        writer.flush()
-    write_card(out, card)
+            if not writer.has(name):
+                writer.write(name, r.split, r.instruction, r.before, r.after, r.label,
+                             {**r.extra, "manifest_line": r.line})
     return out

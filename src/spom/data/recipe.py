@@ -1,4 +1,4 @@
-"""The SP-RT-1 recipe (DESIGN.md §3), for any source of robot episodes with a binary outcome.
+"""The SP-RT-1 recipe (docs/data.md), for any source of robot episodes with a binary outcome.
 
 From each episode: the first and last image, the label from its binary reward or success flag,
 the instruction normalised (lower case, single spaces, no trailing period). Cleansing: listed
@@ -9,8 +9,8 @@ SP-RT-1's 13,915 and proportionally for other totals.
 
 A build is a pure function of (source, options): the source is scanned once (metadata only,
 streamed) into an index kept beside the output, every choice is drawn from seeded generators,
-and the output is written episode by episode through DatasetWriter, so an interrupted build
-continues where it stopped and ends with the same files.
+and the output is written episode by episode (spom.data.build), so an interrupted build continues
+where it stopped and ends with the same files.
 """
 
 from __future__ import annotations
@@ -26,8 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from spom.atomic import atomic_write_bytes
-from spom.data.card import CARD_NAME, write_card
-from spom.data.layout import DatasetWriter
+from spom.data.build import resumable_build, rng
 from spom.errors import SpomError
 
 SP_RT1_SPLITS = (11_915, 1_000, 1_000)
@@ -103,10 +102,6 @@ def read_cleansing(path, episodes: dict[int, SourceEpisode]) -> set[int]:
     return listed
 
 
-def _rng(*key: int) -> np.random.Generator:
-    return np.random.default_rng(list(key))
-
-
 @dataclass(frozen=True)
 class Planned:
     name: str
@@ -121,7 +116,7 @@ def plan(episodes: list[SourceEpisode], config: RecipeConfig, cleansed: set[int]
     episodes and the config."""
     if not episodes:
         return []
-    order = [episodes[i] for i in _rng(config.seed, 1).permutation(len(episodes))]
+    order = [episodes[i] for i in rng(config.seed, 1).permutation(len(episodes))]
     pos = [e for e in order if e.label]
     neg = [e for e in order if not e.label]
     if config.max_positives is not None:
@@ -144,7 +139,7 @@ def plan(episodes: list[SourceEpisode], config: RecipeConfig, cleansed: set[int]
             others = [s for s in pool if s != said]
             if not others:
                 raise SpomError("cleansing needs at least two distinct instructions in the source")
-            said = others[int(_rng(config.seed, 2, e.index).integers(len(others)))]
+            said = others[int(rng(config.seed, 2, e.index).integers(len(others)))]
         out.append(Planned(f"episode{e.index}", split, said, e, swapped))
     return sorted(out, key=lambda p: p.ep.index)  # source order: sequential reads
 
@@ -184,13 +179,6 @@ def _scan(source: Source, out: Path, progress: bool) -> list[SourceEpisode]:
     return episodes
 
 
-def _card_build(out: Path) -> dict | None:
-    try:
-        return json.loads((out / CARD_NAME).read_text()).get("build")
-    except (OSError, ValueError, AttributeError):
-        return None
-
-
 def build(source: Source, out, config: RecipeConfig, name: str, progress: bool = True) -> Path:
     """Build a success-prediction dataset at `out` (SP-RT-1 layout + card.json) from `source`."""
     for key in ("max_episodes", "max_positives"):
@@ -211,24 +199,18 @@ def build(source: Source, out, config: RecipeConfig, name: str, progress: bool =
         except OSError as e:
             raise SpomError(f"{config.cleansing}: cannot read cleansing file ({e.strerror})") from None
         build_opts["cleansing_sha256"] = digest
-    writer = DatasetWriter(out)
-    if writer.info and _card_build(out) != build_opts:
-        raise SpomError(f"{out}: holds episodes of another build (other source or options); "
-                        "use another --out folder or the original options")
     card = {"name": name, "source": source.kind, "build": build_opts}
-    writer.flush()
-    write_card(out, card)  # the options first: a resumed build checks them
-
-    episodes = _scan(source, out, progress)
-    by_index = {e.index: e for e in episodes}
-    if len(by_index) != len(episodes):
-        raise SpomError(f"{source.describe().get('path')}: source episode numbers are not unique")
-    cleansed = read_cleansing(config.cleansing, by_index) if config.cleansing else set()
-    planned = plan(episodes, config, cleansed)
-    todo = [p for p in planned if not writer.has(p.name)]
-    bar = tqdm(total=len(planned), initial=len(planned) - len(todo), desc=name, unit="episode",
-               disable=not progress)
-    try:
+    with resumable_build(out, card, "holds episodes of another build (other source or options); "
+                         "use another --out folder or the original options") as writer:
+        episodes = _scan(source, out, progress)
+        by_index = {e.index: e for e in episodes}
+        if len(by_index) != len(episodes):
+            raise SpomError(f"{source.describe().get('path')}: source episode numbers are not unique")
+        cleansed = read_cleansing(config.cleansing, by_index) if config.cleansing else set()
+        planned = plan(episodes, config, cleansed)
+        todo = [p for p in planned if not writer.has(p.name)]
+        bar = tqdm(total=len(planned), initial=len(planned) - len(todo), desc=name,
+                   unit="episode", disable=not progress)
         with bar:
             for p in todo:
                 images = source.frames(p.ep, picks_for(p.ep.steps, config.frames))
@@ -240,9 +222,6 @@ def build(source: Source, out, config: RecipeConfig, name: str, progress: bool =
                 writer.write(p.name, p.split, p.instruction, images[0], images[1], p.ep.label,
                              extra, images[2:])
                 bar.update()
-    finally:
-        writer.flush()  # also on an error or Ctrl-C: what was written is kept, whole
-    card["cleansed_episodes"] = sum(p.cleansed for p in planned)
-    card["source_episodes"] = len(episodes)
-    write_card(out, card)
+        card["cleansed_episodes"] = sum(p.cleansed for p in planned)
+        card["source_episodes"] = len(episodes)
     return out

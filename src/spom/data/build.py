@@ -1,0 +1,58 @@
+"""What every dataset builder shares: seeded generators, and the resumable build.
+
+A build is a pure function of its options: every choice is drawn from generators keyed by the
+seed and what is being chosen, and the output is written episode by episode through
+DatasetWriter, which keeps whole episodes only. card.json records the options before the first
+episode, so a rerun on the same folder continues the same build and one with other options is
+refused instead of mixing two builds.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from spom.data.card import CARD_NAME, write_card
+from spom.data.io import read_json
+from spom.data.layout import DatasetWriter
+from spom.errors import SpomError
+
+
+def rng(*key: int) -> np.random.Generator:
+    """The generator of one choice, e.g. rng(seed, 2, episode): independent of every other."""
+    return np.random.default_rng(list(key))
+
+
+def previous_build(out: Path) -> dict | None:
+    """The build options card.json at `out` records, or None (no card, or not a card)."""
+    try:
+        return read_json(out / CARD_NAME).get("build")
+    except (SpomError, AttributeError):
+        return None
+
+
+def _same(build: dict | None) -> dict | None:
+    return build
+
+
+@contextmanager
+def resumable_build(out: Path, card: dict, refused: str, link: bool = False,
+                    key: Callable[[dict | None], object] = _same) -> Iterator[DatasetWriter]:
+    """Open the writer at `out` for the build `card["build"]` describes, then write card.json
+    (the card, then the dataset's statistics) before and after the body; the body writes the
+    episodes still missing and may add to `card`.
+
+    Episodes already in the folder must come from the same build: key(the card's previous
+    build options) == key(card["build"]), else SpomError "<out>: <refused>". On an error or
+    Ctrl-C what was written is kept and the final card is not written."""
+    writer = DatasetWriter(out, link=link)
+    if writer.info and key(previous_build(out)) != key(card["build"]):
+        raise SpomError(f"{out}: {refused}")
+    writer.flush()  # an info.json from the start, even for an empty build
+    write_card(out, card)  # the options before the first episode: a resumed build checks them
+    with writer:  # flushes on the way out, also on an error or Ctrl-C
+        yield writer
+    write_card(out, card)
