@@ -17,7 +17,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 def render_ms(fast: bool, size: int, frames: int = 30) -> float:
     from spom.data.metaworld import Actor, TaskEnv
 
-    env = TaskEnv("drawer-open", "corner", size, fast=fast)
+    env = TaskEnv("drawer-open", size, fast=fast)
     run = env.rollout(0, Actor(env.policy))
     env.render(run.states[0])  # the first frame also creates the GL context
     times = []

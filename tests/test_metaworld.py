@@ -14,8 +14,8 @@ from PIL import Image
 
 from spom.data import read_dataset
 from spom.data.instructions import ANTONYMS, INSTRUCTIONS, swap_task
-from spom.data.metaworld import (DEFAULT_HELDOUT_TASKS, DEFAULT_TASKS, FAILURE_MODES, _Options,
-                                 _plan, build_metaworld)
+from spom.data.metaworld import DEFAULT_HELDOUT_TASKS, DEFAULT_TASKS, FAILURE_MODES, build_metaworld
+from spom.data.metaworld.builder import _Options, _plan
 from spom.errors import SpomError
 
 os.environ.setdefault("MUJOCO_GL", "egl")

@@ -1,0 +1,128 @@
+"""The Meta-World v3 simulator as SP-MW uses it: seeded scripted rollouts, frames rendered on
+demand from the recorded states."""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
+SETTLE_STEPS = 10  # steps run after the first reported success before the label is read
+
+
+def quiet_simulator() -> None:
+    """Offscreen rendering without a display, and no gymnasium/metaworld warning noise."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    warnings.simplefilter("ignore")
+
+
+@dataclass
+class Rollout:
+    states: list  # MuJoCo integration state before the first step and after every step
+    success: list  # info["success"] after every step
+
+    @property
+    def steps(self) -> int:
+        return len(self.success)
+
+    @property
+    def succeeded(self) -> bool:
+        return bool(self.success and self.success[-1])
+
+    @property
+    def first_success(self) -> int | None:
+        return next((t for t, s in enumerate(self.success) if s), None)
+
+    def success_at(self, state_index: int) -> bool:
+        return state_index > 0 and self.success[state_index - 1]
+
+
+class TaskEnv:
+    """One Meta-World v3 task: seeded resets, scripted rollouts, frames rendered on demand."""
+
+    def __init__(self, task: str, size: int = 224, fast: bool = True):
+        import gymnasium as gym
+        import metaworld  # noqa: F401  (registers the Meta-World/* environments)
+        from metaworld.policies import ENV_POLICY_MAP
+
+        # num_goals=1: MT1's pre-drawn goals are unused (every reset draws its own from the seed).
+        self.env = gym.make("Meta-World/MT1", env_name=f"{task}-v3", num_goals=1,
+                            render_mode="rgb_array", camera_name="corner", width=size, height=size)
+        self.env.reset(seed=0)  # sets an MT1 task: goal observable, as the experts need
+        self.raw = raw = self.env.unwrapped
+        # Draw each reset's object and goal positions from raw.np_random (seeded per episode)
+        # instead of replaying the frozen MT1 goal.
+        raw._freeze_rand_vec = False
+        raw.seeded_rand_vec = True
+        self.policy = ENV_POLICY_MAP[f"{task}-v3"]()
+        self.horizon = raw.max_path_length
+        self.viewer = self._open_viewer(size, fast)
+
+    def _open_viewer(self, size: int, fast: bool):
+        """fast: ~8x cheaper frames on CPU (software OpenGL). Most of a default frame goes to
+        the 4096² shadow map and 4x multisampling; reflections cost a little more."""
+        import mujoco
+
+        vis = self.raw.model.vis
+        if fast:  # read when the GL context is made, i.e. at the first render
+            vis.quality.shadowsize = 0
+            vis.quality.offsamples = 0
+            vis.global_.offwidth = vis.global_.offheight = size
+        self.raw.render()
+        viewer = self.raw.mujoco_renderer.viewer
+        if fast:
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return viewer
+
+    def rollout(self, seed: int, actor: Callable[[np.ndarray, int], np.ndarray],
+                steps: int | None = None) -> Rollout:
+        """Run actor(observation, step) from the reset of `seed` for `steps` (default: the
+        task's horizon), stopping SETTLE_STEPS after the first reported success."""
+        import mujoco
+
+        raw = self.raw
+        raw.seed(seed)
+        obs, _ = raw.reset()
+        kind = mujoco.mjtState.mjSTATE_INTEGRATION
+        size = mujoco.mj_stateSize(raw.model, kind)
+
+        def state():
+            s = np.empty(size)
+            mujoco.mj_getState(raw.model, raw.data, s, kind)
+            return s
+
+        out, first = Rollout([state()], []), None
+        for t in range(steps or self.horizon):
+            obs, _, _, _, info = raw.step(actor(obs, t))
+            out.states.append(state())
+            out.success.append(bool(info["success"]))
+            if first is None and out.success[-1]:
+                first = t
+            if first is not None and t - first >= SETTLE_STEPS:
+                break
+        return out
+
+    def render(self, state: np.ndarray, camera: str = "corner") -> np.ndarray:
+        import mujoco
+
+        raw = self.raw
+        cam = raw.model.camera(camera).id
+        raw.mujoco_renderer.camera_id = cam
+        mujoco.mj_setState(raw.model, raw.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(raw.model, raw.data)
+        for site in raw._target_site_config:  # as step() does: goal markers sit at the targets
+            raw._set_pos_site(*site)
+        self.viewer.make_context_current()  # one GL context per env, several per process
+        img = raw.render()
+        # The corner cameras' up axis points down: their images come out rotated by 180° (a
+        # vertical flip alone would leave them mirrored).
+        upside_down = raw.data.cam_xmat[cam][7] < 0
+        return np.ascontiguousarray(img[::-1, ::-1] if upside_down else img)
+
+    def close(self) -> None:
+        self.env.close()
