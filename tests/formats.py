@@ -1,21 +1,85 @@
-"""Writers of the real robot-data formats, for tests and benchmarks: an RLDS/TFDS folder as
-Open X-Embodiment ships RT-1 (fractal20220817_data 0.1.0), and a LeRobot dataset (v2.1 or v3.0,
-parquet + mp4). Each episode is {"instruction": str, "rewards": [...], "frames": [HxWx3 uint8]}.
+"""Writers of the real robot-data formats, for tests and benchmarks: TFRecord files of
+tf.train.Example messages, an RLDS/TFDS folder as Open X-Embodiment ships RT-1
+(fractal20220817_data 0.1.0), and a LeRobot dataset (v2.1 or v3.0, parquet + mp4). Each episode
+is {"instruction": str, "rewards": [...], "frames": [HxWx3 uint8]}.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import struct
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
-from spom.data.tfrecord import example_bytes, write_records
+from spom.data.tfrecord import masked_crc32c, read_record_at
 
 RT1 = "fractal20220817_data"
+
+
+# --- TFRecord and tf.train.Example, the wire format spom.data.tfrecord reads -------------------
+
+def frame_record(data: bytes) -> bytes:
+    length = struct.pack("<Q", len(data))
+    return (length + struct.pack("<I", masked_crc32c(length)) + data
+            + struct.pack("<I", masked_crc32c(data)))
+
+
+def write_records(path, records) -> None:
+    """Write byte strings as a TFRecord file."""
+    Path(path).write_bytes(b"".join(frame_record(r) for r in records))
+
+
+def iter_records(path):
+    """Yield (byte offset, record bytes) for each record of a TFRecord file."""
+    with open(path, "rb") as f:
+        index = 0
+        while True:
+            offset = f.tell()
+            data = read_record_at(f, f"{path}: record {index}")
+            if data is None:
+                return
+            yield offset, data
+            index += 1
+
+
+def _encode_varint(v: int) -> bytes:
+    v &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        b = v & 0x7F
+        v >>= 7
+        if v:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _len_field(number: int, payload: bytes) -> bytes:
+    return _encode_varint(number << 3 | 2) + _encode_varint(len(payload)) + payload
+
+
+def example_bytes(features: dict) -> bytes:
+    """Serialize a tf.train.Example. Values: a list of bytes (bytes_list), or a numpy array /
+    list of numbers: floating → float_list, integer or bool → int64_list."""
+    entries = []
+    for key, values in features.items():
+        if isinstance(values, (list, tuple)) and values and isinstance(values[0], (bytes, str)):
+            items = b"".join(_len_field(1, v.encode() if isinstance(v, str) else v) for v in values)
+            feature = _len_field(1, items)
+        else:
+            a = np.asarray(values).ravel()
+            if np.issubdtype(a.dtype, np.floating):
+                feature = _len_field(2, _len_field(1, a.astype("<f4").tobytes()))
+            else:
+                packed = b"".join(_encode_varint(int(x)) for x in a.astype(np.int64))
+                feature = _len_field(3, _len_field(1, packed))
+        entries.append(_len_field(1, _len_field(1, key.encode()) + _len_field(2, feature)))
+    return _len_field(1, b"".join(entries))
 
 
 def jpeg(rgb: np.ndarray, quality: int = 95) -> bytes:
@@ -30,6 +94,8 @@ def frame(rng: np.random.Generator, color, h: int = 256, w: int = 320) -> np.nda
     img = np.asarray(color, dtype=np.float64)[None, None, :] + ramp + rng.normal(0, 4, (h, w, 3))
     return np.clip(img, 0, 255).astype(np.uint8)
 
+
+# --- RLDS (TFDS) ---------------------------------------------------------------------------------
 
 def _tensor(shape, dtype):
     return {"pythonClassName": "tensorflow_datasets.core.features.tensor_feature.Tensor",
@@ -100,6 +166,8 @@ def rlds_order(episodes: list, shards: int = 2) -> list:
     """The episodes in the order write_rlds stores them (source episode numbers)."""
     return [ep for i in range(shards) for ep in episodes[i::shards]]
 
+
+# --- LeRobot -------------------------------------------------------------------------------------
 
 def _png(rgb: np.ndarray) -> bytes:
     buf = io.BytesIO()

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from spom.data.layout import DatasetWriter, problems_summary, read_dataset, write_dataset
+from spom.data.layout import DatasetWriter, problems_summary, read_dataset
 from spom.errors import SpomError
 
 
@@ -16,6 +16,14 @@ def _write(root, n=3, split="train", extra=None):
             img = rng.integers(0, 255, (16, 16, 3), dtype=np.uint8)
             w.write(f"episode{i}", split, "open the drawer", img, img, i % 2 == 0, extra)
     return root
+
+
+def write_dataset(root, episodes):
+    """Write read episodes (with their split) again; image files are copied as they are."""
+    with DatasetWriter(root) as w:
+        for ep in episodes:
+            w.write(ep.id, ep.split or "test", ep.instruction, ep.before, ep.after, ep.label,
+                    ep.extra, ep.frames)
 
 
 def test_round_trip_keeps_extra_fields_and_bytes(tmp_path):

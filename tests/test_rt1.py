@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from formats import frame, jpeg, rlds_order, rt1_example, write_rlds
+from formats import (example_bytes, frame, iter_records, jpeg, rlds_order, rt1_example, write_records,
+                     write_rlds)
 from spom.cli import main
 from spom.data.layout import read_dataset
 from spom.data.recipe import RecipeConfig, SourceEpisode, normalise_instruction, plan, split_counts
 from spom.data.rlds import RLDSSource
 from spom.data.rt1 import build_rt1
-from spom.data.tfrecord import Example, example_bytes, iter_records, write_records
+from spom.data.tfrecord import Example
 from spom.errors import SpomError
 
 COLORS = [(200, 40, 40), (40, 200, 40), (40, 40, 200), (200, 200, 40), (40, 200, 200), (200, 40, 200)]

@@ -226,14 +226,6 @@ def _put_image(img, stem: Path, link: bool = False) -> None:
         save_jpeg(img, stem.with_suffix(".jpg"))
 
 
-def write_dataset(root, episodes: list[Episode]) -> None:
-    """Write episodes (with their split) in the SP-RT-1 layout; image files are copied as is."""
-    with DatasetWriter(root) as w:
-        for ep in episodes:
-            w.write(ep.id, ep.split or "test", ep.instruction, ep.before, ep.after, ep.label,
-                    ep.extra, ep.frames)
-
-
 def fingerprint(ds: Dataset) -> str:
     """Identifies a dataset's contents cheaply: the info file and every image's path and size."""
     import hashlib

@@ -1,4 +1,5 @@
-"""TFRecord files and tf.train.Example messages, read and written without TensorFlow.
+"""TFRecord files and tf.train.Example messages, read without TensorFlow (tests/formats.py
+writes them, for the tests and benchmarks).
 
 A TFRecord file is a sequence of records, each framed as
     uint64 length | uint32 masked_crc32c(length bytes) | data | uint32 masked_crc32c(data)
@@ -14,7 +15,6 @@ asked for, which keeps reading a many-megabyte episode cheap when only its text 
 from __future__ import annotations
 
 import struct
-from pathlib import Path
 
 import numpy as np
 
@@ -61,36 +61,6 @@ def read_record_at(f, where: str) -> bytes | None:
     if masked_crc32c(data) != _CRC.unpack(footer)[0]:
         raise SpomError(f"{where}: bad CRC of the record data (corrupt file)")
     return data
-
-
-def iter_records(path):
-    """Yield (byte offset, record bytes) for each record of a TFRecord file, one at a time."""
-    path = Path(path)
-    try:
-        f = open(path, "rb")
-    except OSError as e:
-        raise SpomError(f"{path}: cannot open TFRecord file ({e.strerror})") from None
-    with f:
-        index = 0
-        while True:
-            offset = f.tell()
-            data = read_record_at(f, f"{path}: record {index}")
-            if data is None:
-                return
-            yield offset, data
-            index += 1
-
-
-def frame_record(data: bytes) -> bytes:
-    length = struct.pack("<Q", len(data))
-    return length + _CRC.pack(masked_crc32c(length)) + data + _CRC.pack(masked_crc32c(data))
-
-
-def write_records(path, records) -> None:
-    """Write byte strings as a TFRecord file (temp file, then rename)."""
-    from spom.atomic import atomic_write_bytes
-
-    atomic_write_bytes(path, b"".join(frame_record(r) for r in records))
 
 
 # --- protobuf wire format ---------------------------------------------------------------------
@@ -211,39 +181,3 @@ class Example:
                         x, pos = _varint(v, pos)
                         out.append(_signed64(x))
         return np.asarray(out, dtype=np.int64)
-
-
-def _len_field(number: int, payload: bytes) -> bytes:
-    return _encode_varint(number << 3 | 2) + _encode_varint(len(payload)) + payload
-
-
-def _encode_varint(v: int) -> bytes:
-    v &= (1 << 64) - 1
-    out = bytearray()
-    while True:
-        b = v & 0x7F
-        v >>= 7
-        if v:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
-
-
-def example_bytes(features: dict) -> bytes:
-    """Serialize a tf.train.Example. Values: a list of bytes (bytes_list), or a numpy array /
-    list of numbers: floating → float_list, integer or bool → int64_list."""
-    entries = []
-    for key, values in features.items():
-        if isinstance(values, (list, tuple)) and values and isinstance(values[0], (bytes, str)):
-            items = b"".join(_len_field(1, v.encode() if isinstance(v, str) else v) for v in values)
-            feature = _len_field(1, items)
-        else:
-            a = np.asarray(values).ravel()
-            if np.issubdtype(a.dtype, np.floating):
-                feature = _len_field(2, _len_field(1, a.astype("<f4").tobytes()))
-            else:
-                packed = b"".join(_encode_varint(int(x)) for x in a.astype(np.int64))
-                feature = _len_field(3, _len_field(1, packed))
-        entries.append(_len_field(1, _len_field(1, key.encode()) + _len_field(2, feature)))
-    return _len_field(1, b"".join(entries))
