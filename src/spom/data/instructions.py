@@ -1,7 +1,7 @@
 """Instruction sentences for Meta-World tasks, and which instructions contradict an episode.
 
 Sentences are short and lower-case, in the style of RT-1's ("open the drawer"). Every task has
-several paraphrases. An instruction swap (DESIGN.md §3) gives a successful episode another task's
+several paraphrases. An instruction swap (docs/data.md) gives a successful episode another task's
 instruction; it must then be false for what the robot did, so a swap prefers the antonym task
 that shares the scene (drawer-open ↔ drawer-close) and never picks a task whose sentences would
 also describe the episode (pressing "the button" on the coffee machine is pressing a button).

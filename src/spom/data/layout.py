@@ -1,4 +1,4 @@
-"""The public on-disk layouts, read unchanged and written the same way (DESIGN.md §3).
+"""The public on-disk layouts, read unchanged and written the same way (docs/data.md).
 
 SP-RT-1: <root>/info.json + <root>/{train,valid,test}/episode<N>/ with exactly two images
 (sorted names: before, after). SP-HSR: <root>/hsr_info.json + <root>/hsr_data/hsr_episode<N>/.
@@ -7,6 +7,7 @@ An episode folder may also hold a frames/ subfolder (evenly spaced video frames)
 
 from __future__ import annotations
 
+import hashlib
 import re
 import shutil
 import time
@@ -42,6 +43,10 @@ class Dataset:
 
     def all_episodes(self) -> list[Episode]:
         return [e for eps in self.splits.values() for e in eps]
+
+    @property
+    def info_path(self) -> Path:
+        return self.root / ("info.json" if self.layout == "sp-rt-1" else "hsr_info.json")
 
 
 def _read_info(path: Path) -> dict:
@@ -122,7 +127,7 @@ DROP = object()  # an update_info value that removes the field
 def update_info(ds: Dataset, fields: dict[str, dict]) -> Path:
     """Merge fields into episodes' info entries ({episode name: {field: value}}; the value DROP
     removes a field) and rewrite the info file atomically; every other entry and field is kept."""
-    path = ds.root / ("info.json" if ds.layout == "sp-rt-1" else "hsr_info.json")
+    path = ds.info_path
     info = _read_info(path)
     for name, updates in fields.items():
         entry = info[name]
@@ -228,11 +233,8 @@ def _put_image(img, stem: Path, link: bool = False) -> None:
 
 def fingerprint(ds: Dataset) -> str:
     """Identifies a dataset's contents cheaply: the info file and every image's path and size."""
-    import hashlib
-
     h = hashlib.sha256()
-    info = ds.root / ("info.json" if ds.layout == "sp-rt-1" else "hsr_info.json")
-    h.update(info.read_bytes())
+    h.update(ds.info_path.read_bytes())
     for ep in ds.all_episodes():
         for p in (ep.before, ep.after):
             h.update(f"{p.relative_to(ds.root)}:{p.stat().st_size};".encode())
