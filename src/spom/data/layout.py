@@ -1,4 +1,4 @@
-"""The public on-disk layouts, read unchanged and written the same way (DESIGN.md §3).
+"""The public on-disk layouts, read unchanged and written the same way (docs/data.md).
 
 SP-RT-1: <root>/info.json + <root>/{train,valid,test}/episode<N>/ with exactly two images
 (sorted names: before, after). SP-HSR: <root>/hsr_info.json + <root>/hsr_data/hsr_episode<N>/.
@@ -7,18 +7,17 @@ An episode folder may also hold a frames/ subfolder (evenly spaced video frames)
 
 from __future__ import annotations
 
-import json
+import hashlib
 import re
 import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from PIL import Image
-
 from spom.atomic import atomic_write_json, replace_dir
 from spom.data.episode import Episode
-from spom.data.images import is_image_file, save_jpeg
+from spom.data.images import image_error, is_image_file, save_jpeg
+from spom.data.io import read_json
 from spom.errors import SpomError
 
 SPLITS = ("train", "valid", "test")
@@ -45,24 +44,16 @@ class Dataset:
     def all_episodes(self) -> list[Episode]:
         return [e for eps in self.splits.values() for e in eps]
 
+    @property
+    def info_path(self) -> Path:
+        return self.root / ("info.json" if self.layout == "sp-rt-1" else "hsr_info.json")
+
 
 def _read_info(path: Path) -> dict:
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SpomError(f"{path}: not valid JSON ({e})") from None
+    info = read_json(path)
     if not isinstance(info, dict):
         raise SpomError(f"{path}: expected an object mapping episode names to entries")
     return info
-
-
-def _check_image(path: Path) -> str | None:
-    try:
-        with Image.open(path) as img:
-            img.verify()
-    except Exception as e:  # PIL raises many types for corrupt files
-        return f"unreadable image {path.name} ({type(e).__name__})"
-    return None
 
 
 def _load_episode(name: str, folder: Path, entry, split: str) -> tuple[Episode | None, str | None]:
@@ -78,9 +69,9 @@ def _load_episode(name: str, folder: Path, entry, split: str) -> tuple[Episode |
     if len(images) != 2:
         return None, f"not exactly two images ({len(images)})"
     for p in images:
-        bad = _check_image(p)
-        if bad:
-            return None, bad
+        why = image_error(p)
+        if why:
+            return None, f"unreadable image {p.name} ({why})"
     frames_dir = folder / "frames"
     frames = sorted(p for p in frames_dir.iterdir() if is_image_file(p)) if frames_dir.is_dir() else []
     extra = {k: v for k, v in entry.items() if k not in ("description", "succeeded")}
@@ -136,7 +127,7 @@ DROP = object()  # an update_info value that removes the field
 def update_info(ds: Dataset, fields: dict[str, dict]) -> Path:
     """Merge fields into episodes' info entries ({episode name: {field: value}}; the value DROP
     removes a field) and rewrite the info file atomically; every other entry and field is kept."""
-    path = ds.root / ("info.json" if ds.layout == "sp-rt-1" else "hsr_info.json")
+    path = ds.info_path
     info = _read_info(path)
     for name, updates in fields.items():
         entry = info[name]
@@ -240,21 +231,10 @@ def _put_image(img, stem: Path, link: bool = False) -> None:
         save_jpeg(img, stem.with_suffix(".jpg"))
 
 
-def write_dataset(root, episodes: list[Episode]) -> None:
-    """Write episodes (with their split) in the SP-RT-1 layout; image files are copied as is."""
-    with DatasetWriter(root) as w:
-        for ep in episodes:
-            w.write(ep.id, ep.split or "test", ep.instruction, ep.before, ep.after, ep.label,
-                    ep.extra, ep.frames)
-
-
 def fingerprint(ds: Dataset) -> str:
     """Identifies a dataset's contents cheaply: the info file and every image's path and size."""
-    import hashlib
-
     h = hashlib.sha256()
-    info = ds.root / ("info.json" if ds.layout == "sp-rt-1" else "hsr_info.json")
-    h.update(info.read_bytes())
+    h.update(ds.info_path.read_bytes())
     for ep in ds.all_episodes():
         for p in (ep.before, ep.after):
             h.update(f"{p.relative_to(ds.root)}:{p.stat().st_size};".encode())
