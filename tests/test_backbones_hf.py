@@ -187,6 +187,40 @@ def test_clip_resnet_preprocessing_is_clips(clip_rn):
     assert torch.allclose(x, torch.from_numpy(rows).permute(2, 0, 1).float(), atol=1e-5)
 
 
+# Golden outputs of the tiny CLIP ResNet (tiny_models: fixed seed) on sample_images() and TEXTS,
+# recorded from the pre-refactor implementation at commit cd95ec4 (spom/encoders/clip_resnet.py
+# and imageprep.py), so any change of the hand-written preprocessing or of either tower shows.
+GOLDEN_PREP_SUMS = [2333.4426472375635, 2198.6947454682086, 2314.6293716781074]
+GOLDEN_POOLED = [[0.15542112290859222, -0.27261248230934143, 0.09831821918487549],  # channels 1, 8, 12
+                 [0.15542557835578918, -0.27262741327285767, 0.09832248091697693],
+                 [0.1554124653339386, -0.27261584997177124, 0.09833227097988129]]
+GOLDEN_GRID = [[0.3853038549423218, 0.1698642373085022, 0.2212325483560562, 0.23611173033714294],
+               [0.38531947135925293, 0.17070111632347107, 0.22200031578540802, 0.2365841269493103],
+               [0.38537347316741943, 0.16958938539028168, 0.22108767926692963, 0.23573078215122223]]
+GOLDEN_GRID_AT = ((5, 1), (6, 97), (6, 64), (11, 123))  # (token, channel)
+GOLDEN_GRID_SUMS = [271.2600352399313, 271.2807722169673, 271.27011264395696]
+GOLDEN_TEXT = [[0.9261199235916138, 3.356086254119873, -0.0298377126455307, 0.7103148102760315],  # channels 0-3
+               [0.8261298537254333, 3.4246511459350586, -0.052660807967185974, 0.8281142711639404],
+               [0.7122354507446289, 3.503051280975342, -0.16255784034729004, 0.6433051824569702]]
+
+
+def test_clip_resnet_golden_outputs(clip_rn):
+    folder = clip_rn["open_clip_bin"].parent
+    image, text = create_backbone(f"clip-rn:{folder}"), create_backbone(f"clip-rn-text:{folder}")
+    images = sample_images()
+    x = image.preprocess(images)
+    assert [float(x[b].sum(dtype=torch.float64)) for b in range(3)] == pytest.approx(GOLDEN_PREP_SUMS, abs=1e-3)
+    out = image.encode(images)
+    # The tiny random net's image outputs differ between images by ~1e-4: compared at 1e-5.
+    pooled = [[float(out["pooled"][b, 0, c]) for c in (1, 8, 12)] for b in range(3)]
+    grid = [[float(out["grid"][b, t, c]) for t, c in GOLDEN_GRID_AT] for b in range(3)]
+    for got, want in ((pooled, GOLDEN_POOLED), (grid, GOLDEN_GRID)):
+        assert np.allclose(got, want, rtol=0, atol=1e-5), (got, want)
+    assert [float(out["grid"][b].sum(dtype=torch.float64)) for b in range(3)] == pytest.approx(GOLDEN_GRID_SUMS, abs=1e-3)
+    emb = text.encode(TEXTS)["pooled"]
+    assert np.allclose([[float(emb[b, 0, c]) for c in range(4)] for b in range(3)], GOLDEN_TEXT, rtol=1e-4, atol=1e-4)
+
+
 def test_clip_resnet_text_with_both_tokenizer_layouts(clip_rn, tmp_path):
     hf = create_backbone(f"clip-rn-text:{clip_rn['open_clip_bin']}")
     assert hf.kind == "text" and hf.outputs == {"pooled": (1, 16)}
