@@ -82,8 +82,8 @@ def save_models(folder: Path, quick: bool) -> dict[str, str]:
     from transformers import (BertConfig, BertModel, BertTokenizerFast, BitImageProcessorPil, Dinov2Config,
                               Dinov2Model, ViTConfig, ViTImageProcessorPil, ViTModel)
 
-    from spom.encoders.clip_resnet import CLIPResNet, CLIPResNetConfig, _bytes_to_unicode
-    from spom.encoders.hf_vision import quiet_transformers
+    from spom.backbones.clip_resnet import CLIPResNet, CLIPResNetConfig, _bytes_to_unicode
+    from spom.backbones.hf import quiet_transformers
 
     quiet_transformers()
     torch.manual_seed(0)
@@ -130,7 +130,7 @@ def child(spec: str, reps_json: str) -> None:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from spom.encoders import create_backbone
+    from spom.backbones import create_backbone
 
     reps = {int(k): v for k, v in json.loads(reps_json).items()}
     bb = create_backbone(spec)

@@ -2,7 +2,7 @@
 
     pipeline   encode_cached(JPEG paths, fresh FeatureCache): hash the file bytes, decode,
                normalise, forward, float16, write one cache entry per image
-    bare       forward_bare (extract_features) on the same images, already preprocessed
+    bare       the network alone (bb.net.extract_features) on the same images, already preprocessed
     all hits   encode_cached again on the same cache: every entry read back, no forward
 
 The machine is shared and its load swings within seconds, so the comparison is made batch by
@@ -24,9 +24,9 @@ import torch
 
 from _common import median, parse_args, percentile, photo_like, report, timed
 
+from spom.backbones import create_backbone
+from spom.backbones.efficientnet import preprocess
 from spom.data.images import load_rgb, save_jpeg
-from spom.encoders import create_backbone
-from spom.encoders.efficientnet import preprocess
 from spom.features.cache import FeatureCache, image_key
 from spom.features.extract import _to_store, encode_cached
 
@@ -53,7 +53,7 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
 
     def bare(b):
         with torch.inference_mode():
-            bb.forward_bare(x[b:b + BATCH])
+            bb.net.extract_features(x[b:b + BATCH])
 
     bare(0), bb.encode(decoded[:BATCH])  # warm-up: first calls build kernels, allocate
     t_bare, t_pipe, t_hits = [], [], []
@@ -84,7 +84,7 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
     ips = lambda ts: BATCH / median(ts)  # noqa: E731
     rows = [("images (224×224 JPEG) × passes", f"{n} × {rounds}"),
             ("backbone load (s)", load_s),
-            ("bare forward_bare (images/s)", ips(t_bare)),
+            ("bare extract_features (images/s)", ips(t_bare)),
             ("pipeline, cold cache (images/s)", ips(t_pipe)),
             ("pipeline, all cache hits (images/s)", ips(t_hits)),
             ("pipeline / bare time (median ratio)", median(ratios)),

@@ -31,9 +31,9 @@ DELAY_S = 0.05
 def main() -> None:
     args = parse_args(__doc__.splitlines()[0])
     started = time.perf_counter()
-    from spom.encoders.http import RetryPolicy
-    from spom.encoders.narrators import create_narrator
-    from spom.features.narratives import NarrativeCache, narrate_images
+    from spom.apiclient import RetryPolicy
+    from spom.narration import create_narrator
+    from spom.narration.cache import NarrativeCache, narrate_images
 
     n_images = 8 if args.quick else 64
     repeats = 1 if args.quick else 3

@@ -46,7 +46,7 @@ def finetune_steps(batch: int, rounds: int) -> dict:
     import torch
     import torch.nn.functional as F
 
-    from spom.encoders.registry import create_backbone
+    from spom.backbones import create_backbone
     from spom.features.table import PIXELS
     from spom.finetune import FineTuned, decoder_shapes
 

@@ -3,6 +3,7 @@ models built from a config and saved in the real distribution format (tests/tiny
 Each family is checked against its own reference (the transformers model and image processor;
 for CLIP ResNet, OpenAI's key layout and CLIP's preprocessing)."""
 
+import json
 import os
 import subprocess
 import sys
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from spom.encoders import create_backbone
+from spom.backbones import create_backbone
 from spom.errors import SpomError
 from tiny_models import (make_dinov2, make_hf_clip, make_siglip, make_vit, save_clip_resnet, sample_images,
                          tiny_clip_resnet_state_dict)
@@ -42,7 +43,7 @@ def test_vit_cls_and_grid_match_the_transformers_model(models):
     bb = create_backbone(f"hf-vit:{models['vit']}")
     assert bb.kind == "image" and bb.outputs == {"cls": (1, 32), "grid": (16, 32)}
     images = sample_images()
-    assert torch.allclose(bb.prep(images), _pixels(models["vit"], images), atol=1e-6)
+    assert torch.allclose(bb.preprocess(images), _pixels(models["vit"], images), atol=1e-6)
     out = bb.encode(images)
     assert out["cls"].shape == (3, 1, 32) and out["grid"].shape == (3, 16, 32)
     ref = ViTModel.from_pretrained(models["vit"]).eval()(pixel_values=_pixels(models["vit"], images))
@@ -56,13 +57,40 @@ def test_dinov2_uses_its_processor_settings(models, tmp_path):
     bb = create_backbone(f"hf-dinov2:{models['dinov2']}")
     assert bb.outputs == {"cls": (1, 32), "grid": (16, 32)}  # 56 px crop / patch 14
     images = sample_images()
-    assert torch.allclose(bb.prep(images), _pixels(models["dinov2"], images), atol=1e-6)
+    assert torch.allclose(bb.preprocess(images), _pixels(models["dinov2"], images), atol=1e-6)
     ref = Dinov2Model.from_pretrained(models["dinov2"]).eval()(pixel_values=_pixels(models["dinov2"], images))
     assert torch.allclose(bb.encode(images)["cls"][:, 0], ref.pooler_output, atol=1e-5)
     # Saved without a processor: facebook/dinov2-*'s own (shorter side 256, center crop 224).
     bare = create_backbone(f"hf-dinov2:{make_dinov2(tmp_path / 'bare', processor=False)}")
-    assert (bare.prep.shortest_edge, bare.prep.crop) == (256, (224, 224)) and bare.outputs["grid"] == (256, 32)
+    settings = bare.processor.to_dict()
+    assert settings["size"] == {"shortest_edge": 256} and settings["crop_size"] == {"height": 224, "width": 224}
+    assert bare.outputs["grid"] == (256, 32) and bare.id.endswith("@224x224-bicubic-" + bare.id[-8:])
     assert bare.id != bb.id  # the preprocessing is part of the cache key
+    assert bare.preprocess(images).shape == (3, 3, 224, 224)
+
+
+@pytest.mark.parametrize("family, make, settings", [
+    ("hf-vit", make_vit, {"do_normalize": False}),
+    ("hf-dinov2", make_dinov2, {"do_resize": False}),  # center crop 56 only
+    ("hf-clip", make_hf_clip, {"do_center_crop": False, "size": {"height": 32, "width": 32}}),
+    ("hf-siglip", make_siglip, {"do_rescale": False, "do_normalize": False}),
+])
+def test_processor_settings_that_turn_a_step_off_are_followed(family, make, settings, tmp_path):
+    """A preprocessor_config.json that turns a step off is preprocessed as its transformers
+    processor does, and names a different backbone id than the family's usual settings."""
+    folder = make(tmp_path / "model")
+    usual = create_backbone(f"{family}:{folder}")
+    config = json.loads((folder / "preprocessor_config.json").read_text())
+    (folder / "preprocessor_config.json").write_text(json.dumps({**config, **settings}))
+    bb = create_backbone(f"{family}:{folder}")
+    rng = np.random.default_rng(3)
+    images = [rng.integers(0, 256, (64 + 8 * i, 72, 3), dtype=np.uint8) for i in range(2)]
+    want = _pixels(folder, images).float()
+    got = bb.preprocess(images)
+    assert got.dtype == torch.float32 and got.shape == want.shape and torch.allclose(got, want, atol=1e-6)
+    assert not (got.shape == usual.preprocess(images).shape and torch.allclose(got, usual.preprocess(images)))
+    assert bb.id != usual.id
+    bb.encode(images)  # the model takes them
 
 
 def test_hf_clip_image_and_text_embeddings_are_clipmodels(models):
@@ -72,7 +100,7 @@ def test_hf_clip_image_and_text_embeddings_are_clipmodels(models):
     image, text = create_backbone(f"hf-clip:{folder}"), create_backbone(f"hf-clip-text:{folder}")
     assert image.outputs == {"pooled": (1, 24)} and text.kind == "text" and text.outputs == {"pooled": (1, 24)}
     images = sample_images()
-    assert torch.allclose(image.prep(images), _pixels(folder, images), atol=1e-6)
+    assert torch.allclose(image.preprocess(images), _pixels(folder, images), atol=1e-6)
     ref = CLIPModel.from_pretrained(folder).eval()
     with torch.no_grad():
         want_img = ref.get_image_features(pixel_values=_pixels(folder, images)).pooler_output
@@ -91,7 +119,7 @@ def test_siglip_image_and_text_embeddings_are_siglipmodels(models):
     image, text = create_backbone(f"hf-siglip:{folder}"), create_backbone(f"hf-siglip-text:{folder}")
     assert image.outputs == {"pooled": (1, 32)} and text.outputs == {"pooled": (1, 32)}
     images = sample_images()
-    assert torch.allclose(image.prep(images), _pixels(folder, images), atol=1e-6)
+    assert torch.allclose(image.preprocess(images), _pixels(folder, images), atol=1e-6)
     ref = SiglipModel.from_pretrained(folder).eval()
     with torch.no_grad():
         want_img = ref.get_image_features(pixel_values=_pixels(folder, images)).pooler_output
@@ -179,9 +207,9 @@ def test_clip_resnet_preprocessing_is_clips(clip_rn):
     proc = CLIPImageProcessorPil(size={"shortest_edge": 64}, crop_size={"height": 64, "width": 64})
     images = sample_images()
     even = [images[0], images[2]]  # crop margins where floor and round agree
-    assert torch.allclose(bb.prep(even), proc(even, return_tensors="pt")["pixel_values"], atol=1e-6)
+    assert torch.allclose(bb.preprocess(even), proc(even, return_tensors="pt")["pixel_values"], atol=1e-6)
     # 75×64: an 11-pixel margin; torchvision's CenterCrop (OpenAI CLIP) starts at round(5.5) = 6.
-    x = bb.prep([images[1]])[0]
+    x = bb.preprocess([images[1]])[0]
     rows = (images[1][6:70].astype(np.float32) / 255 - np.array([0.48145466, 0.4578275, 0.40821073])) \
         / np.array([0.26862954, 0.26130258, 0.27577711])
     assert torch.allclose(x, torch.from_numpy(rows).permute(2, 0, 1).float(), atol=1e-5)
@@ -207,6 +235,8 @@ GOLDEN_TEXT = [[0.9261199235916138, 3.356086254119873, -0.0298377126455307, 0.71
 def test_clip_resnet_golden_outputs(clip_rn):
     folder = clip_rn["open_clip_bin"].parent
     image, text = create_backbone(f"clip-rn:{folder}"), create_backbone(f"clip-rn-text:{folder}")
+    # The ids key cached features: unchanged too.
+    assert image.id == f"clip-rn:{folder}@64x64-bicubic-7a5d90e3" and text.id == f"clip-rn-text:{folder}@tok16"
     images = sample_images()
     x = image.preprocess(images)
     assert [float(x[b].sum(dtype=torch.float64)) for b in range(3)] == pytest.approx(GOLDEN_PREP_SUMS, abs=1e-3)
@@ -267,7 +297,7 @@ def test_another_familys_checkpoint_is_refused(models):
 
 def test_paper_models_not_cached_offline_name_the_model_id(tmp_path):
     """The fixed names resolve to the real hub ids; offline and not cached → one line each."""
-    code = ("from spom.encoders import create_backbone\nfrom spom.errors import SpomError\n"
+    code = ("from spom.backbones import create_backbone\nfrom spom.errors import SpomError\n"
             "for name in ['vit-b16-in21k', 'dinov2-large', 'clip-rn101', 'clip-rn101-text', 'bert-base-uncased']:\n"
             "    try:\n        create_backbone(name)\n    except SpomError as e:\n        print(e)\n")
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp_path / "empty-hf-home"),

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from fake_api import EMBED_DIM, FakeAPI, Rule, embedding, image_of, prompt_of
+from spom.backbones import create_backbone
 from spom.cli import main
 from spom.data.layout import read_dataset
-from spom.encoders import create_backbone
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
 from spom.features.extract import encode_cached
@@ -97,8 +97,8 @@ def refuse(*a, **k):
 socket.socket.connect = refuse
 socket.create_connection = refuse
 import spom, spom.cli
-from spom.encoders import create_backbone
-from spom.encoders.narrators import create_narrator
+from spom.backbones import create_backbone
+from spom.narration import create_narrator
 from spom.features.table import Encoders
 from spom.encoders.representation import RepresentationConfig
 bb = create_backbone("openai-embed:text-embedding-3-large")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from spom.encoders import create_backbone
+from spom.backbones import create_backbone
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache, image_key
 from spom.features.extract import encode_cached

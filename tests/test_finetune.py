@@ -19,8 +19,8 @@ import spom
 from conftest import tiny_preset, write_synthetic
 from spom.cli import main
 from spom.data.layout import read_dataset
-from spom.encoders.efficientnet import EfficientNetLite
-from spom.encoders.registry import Backbone, create_backbone, register
+from spom.backbones.efficientnet import EfficientNetLite
+from spom.backbones.registry import Backbone, create_backbone, register
 from spom.encoders.representation import RepresentationConfig
 from spom.errors import SpomError
 from spom.experiment import train_run

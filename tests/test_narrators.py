@@ -10,11 +10,10 @@ import pytest
 from PIL import Image
 
 from fake_api import FakeAPI, Rule, description, image_of, prompt_of
-from spom.encoders.http import ApiError, RetryPolicy
-from spom.encoders.narrators import (PAPER_PROMPT, Decoding, NarrationError, create_narrator,
-                                     narrative_prompt)
+from spom.apiclient import ApiError, RetryPolicy
 from spom.errors import SpomError
-from spom.features.narratives import NarrativeCache, narrate_images
+from spom.narration import PAPER_PROMPT, Decoding, NarrationError, create_narrator, narrative_prompt
+from spom.narration.cache import NarrativeCache, narrate_images
 
 FAST = RetryPolicy(attempts=4, backoff_s=0.01, max_wait_s=2.0, timeout_s=5.0)
 
@@ -256,7 +255,7 @@ def test_local_model_errors_are_one_line(tmp_path, images):
 def test_retry_after_forms():
     import email.utils
 
-    from spom.encoders.http import _retry_after
+    from spom.apiclient import _retry_after
 
     soon = email.utils.formatdate(time.time() + 30, usegmt=True)
     assert _retry_after({"Retry-After": "2.5"}) == 2.5

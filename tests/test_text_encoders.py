@@ -4,7 +4,7 @@ builds from a config and saves, exactly the path a user's model id or folder tak
 import pytest
 import torch
 
-from spom.encoders import create_backbone
+from spom.backbones import create_backbone
 from spom.errors import SpomError
 
 
@@ -35,7 +35,7 @@ def test_minilm_from_pypi_separates_antonyms_weakly_when_pooled():
     bb = create_backbone("minilm-l6")
     out = bb.encode(["open the drawer", "close the drawer", "pick up the red block"])
     p = out["pooled"][:, 0]
-    # DESIGN.md §4: pooled MiniLM puts antonym instructions at cosine ~0.905.
+    # docs/backbones.md: pooled MiniLM puts antonym instructions at cosine ~0.905.
     assert 0.85 < float(p[0] @ p[1]) < 0.95 and float(p[0] @ p[2]) < float(p[0] @ p[1])
     # At token level the differing verb is clearly apart.
     t = out["tokens"]

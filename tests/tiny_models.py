@@ -46,7 +46,7 @@ def make_dinov2(folder, processor: bool = True):
 
 
 def byte_alphabet() -> list[str]:
-    from spom.encoders.clip_resnet import _bytes_to_unicode
+    from spom.backbones.clip_resnet import _bytes_to_unicode
 
     return list(_bytes_to_unicode().values())
 
@@ -116,7 +116,7 @@ def make_siglip(folder):
 def tiny_clip_resnet_state_dict() -> dict:
     """A random CLIP ResNet (1-2 blocks a stage, width 8, 64 px; a 1-layer text transformer) as
     OpenAI's / open_clip's CLIP holds it, BatchNorm statistics randomised so they matter."""
-    from spom.encoders.clip_resnet import CLIPResNet, CLIPResNetConfig
+    from spom.backbones.clip_resnet import CLIPResNet, CLIPResNetConfig
 
     torch.manual_seed(0)
     cfg = CLIPResNetConfig(embed_dim=16, image_resolution=64, vision_layers=(1, 1, 2, 1), vision_width=8,
@@ -137,7 +137,7 @@ def save_clip_resnet(folder, fmt: str = "open_clip_bin", tokenizer: str | None =
     or torchscript (RN101.pt-like TorchScript archive). Returns the checkpoint path."""
     import warnings
 
-    from spom.encoders.clip_resnet import CLIPResNet, CLIPResNetConfig
+    from spom.backbones.clip_resnet import CLIPResNet, CLIPResNetConfig
 
     folder.mkdir(parents=True, exist_ok=True)
     sd = tiny_clip_resnet_state_dict()

@@ -13,7 +13,7 @@ from safetensors.torch import load_file, save_file
 
 import spom
 from spom.atomic import atomic_write_json, replace_dir
-from spom.encoders.registry import create_backbone
+from spom.backbones import create_backbone
 from spom.errors import SpomError
 from spom.finetune import FineTuned, representations
 from spom.model.config import Preset

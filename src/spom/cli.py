@@ -143,8 +143,8 @@ def _cmd_predict(a) -> None:
 
 
 def _cmd_narrate(a) -> None:
-    from spom.encoders.narrators import create_narrator
-    from spom.features.narratives import narrate_dataset
+    from spom.narration import create_narrator
+    from spom.narration.cache import narrate_dataset
     from spom.paths import default_cache_dir
 
     if a.workers < 1:

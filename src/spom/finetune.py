@@ -15,7 +15,7 @@ import math
 import torch
 import torch.nn as nn
 
-from spom.encoders.registry import Backbone
+from spom.backbones import Backbone
 from spom.encoders.representation import RepresentationConfig, split_source
 from spom.errors import SpomError
 from spom.features.table import PIXELS, _pool_grid

@@ -1,5 +1,1 @@
-"""Frozen backbones behind one interface (a timm-like registry), and the λ-representation slots."""
-
-from spom.encoders.registry import Backbone, available_backbones, create_backbone
-
-__all__ = ["Backbone", "available_backbones", "create_backbone"]
+"""Formerly the backbones and narrators; these now live in spom.backbones and spom.narration."""

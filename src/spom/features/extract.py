@@ -7,7 +7,7 @@ import torch
 from tqdm.auto import tqdm
 
 from spom.data.images import load_rgb
-from spom.encoders.registry import Backbone
+from spom.backbones import Backbone
 from spom.features.cache import FeatureCache, image_key, text_key
 
 # Features are stored as float16 (half the disk and RAM); masks stay boolean.

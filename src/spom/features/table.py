@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from spom.data.images import load_rgb
-from spom.encoders.registry import Backbone, create_backbone
+from spom.backbones import Backbone, create_backbone
 from spom.encoders.representation import RepresentationConfig, split_source
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
@@ -61,7 +61,7 @@ class Encoders:
 
     def narrator(self):
         if self._narrator is None:
-            from spom.encoders.narrators import create_narrator
+            from spom.narration import create_narrator
 
             self._narrator = create_narrator(self.rep.narrator)
         return self._narrator
@@ -133,7 +133,7 @@ def _narratives(encoders: Encoders, instructions, befores, afters, narratives, c
             raise SpomError(f"sample {i}: narrative_before / narrative_after must be text or null")
     gaps = [(side, i) for side in (0, 1) for i in range(len(pairs)) if texts[side][i] is None]
     if gaps and encoders.rep.narrator:
-        from spom.features.narratives import NarrativeCache, narrate_images, narrative_cache_dir
+        from spom.narration.cache import NarrativeCache, narrate_images, narrative_cache_dir
 
         ncache = NarrativeCache(narrative_cache_dir(cache.root)) if cache is not None else None
         images = [(befores, afters)[side][i] for side, i in gaps]

@@ -19,10 +19,10 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from spom.apiclient import ApiError
 from spom.atomic import atomic_write_json
-from spom.encoders.http import ApiError
-from spom.encoders.narrators import PAPER_PROMPT, NarrationError, Narrator, narrative_prompt
 from spom.features.cache import image_key
+from spom.narration.narrator import PAPER_PROMPT, NarrationError, Narrator, narrative_prompt
 
 
 def narrative_cache_dir(feature_cache_root) -> Path:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from spom.encoders.registry import TrainableImageBackbone, register
+from spom.backbones.registry import TrainableImageBackbone, register
 
 GRID_BLOCK = 10  # last block at stride 16 in Lite0 (14×14×112 at 224 input)
 
@@ -65,10 +65,6 @@ class EfficientNetLite(TrainableImageBackbone):
             "pooled": x.mean(dim=(2, 3))[:, None, :],
             "grid": grid.flatten(2).transpose(1, 2).contiguous(),
         }
-
-    def forward_bare(self, x: torch.Tensor) -> torch.Tensor:
-        """The backbone alone on a preprocessed batch (for the overhead benchmark)."""
-        return self.net.extract_features(x)
 
 
 register("efficientnet-lite0")(lambda: EfficientNetLite("efficientnet-lite0"))

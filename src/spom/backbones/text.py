@@ -5,15 +5,15 @@ Outputs: `tokens` (max_tokens × dim, last hidden states, with `tokens_mask`), `
 sentence-transformers mean over real tokens, L2-normalised) and, for "hf-text:" models that have
 one, `pooler` (BERT's pooler_output: tanh(W·[CLS])). "hf-text:<id>@128" sets max_tokens.
 "bert-base-uncased" is the paper's BERT at 16 tokens (instructions), "bert-base-uncased@128" at
-128 (narratives), DESIGN.md §1.
+128 (narratives), as in docs/paper.md.
 """
 
 from __future__ import annotations
 
 import torch
 
-from spom.encoders.registry import Backbone, register, register_prefix
-from spom.errors import SpomError
+from spom.backbones.hf import loading
+from spom.backbones.registry import Backbone, register, register_prefix
 
 
 def _minilm_path() -> str:
@@ -27,18 +27,10 @@ class HFTextEncoder(Backbone):
 
     def __init__(self, name_or_path: str, max_tokens: int = 16, label: str | None = None, pooler: bool = True):
         from transformers import AutoModel, AutoTokenizer
-        from transformers.utils import logging as hf_logging
 
-        hf_logging.set_verbosity_error()
-        hf_logging.disable_progress_bar()
-        try:
+        with loading("text model", name_or_path):
             self.tokenizer = AutoTokenizer.from_pretrained(name_or_path)
             self.net, info = AutoModel.from_pretrained(name_or_path, output_loading_info=True)
-        except (OSError, ValueError) as e:
-            raise SpomError(
-                f"text model {name_or_path!r} could not be loaded ({str(e).splitlines()[0]}); "
-                "with no network, put it in the Hugging Face cache (HF_HOME) or give a local folder"
-            ) from None
         self.net.eval()
         self.max_tokens = max_tokens
         # A pooler missing from the checkpoint (sentence-transformers models) would be random.

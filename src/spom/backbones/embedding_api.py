@@ -17,8 +17,8 @@ import os
 
 import torch
 
-from spom.encoders.http import RetryPolicy, api_base, api_key, post_json
-from spom.encoders.registry import Backbone, register_prefix
+from spom.apiclient import RetryPolicy, api_base, api_key, post_json
+from spom.backbones.registry import Backbone, register_prefix
 from spom.errors import SpomError
 
 DEFAULT_BASE = "https://api.openai.com/v1"

@@ -28,8 +28,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from spom.encoders.imageprep import clip_prep
-from spom.encoders.registry import Backbone, TrainableImageBackbone, register, register_prefix
+from spom.backbones.hf import not_loaded, quiet_transformers
+from spom.backbones.imageprep import CLIPTransform
+from spom.backbones.registry import Backbone, TrainableImageBackbone, register, register_prefix
 from spom.errors import SpomError
 
 RN101_HUB = "timm/resnet101_clip.openai"
@@ -261,10 +262,8 @@ def resolve_checkpoint(source: str) -> tuple[Path, str]:
             return Path(hf_hub_download(source, name)), source
         except Exception as e:  # noqa: BLE001 - hub errors have many types; the first one is reported
             first_error = first_error or e
-    raise SpomError(
-        f"CLIP model {source!r} could not be loaded ({str(first_error).splitlines()[0]}); with no network, "
-        "put it in the Hugging Face cache (HF_HOME) or give a checkpoint file or folder "
-        "('clip-rn:/path/to/RN101.pt' in the preset)")
+    raise SpomError(not_loaded("CLIP model", source, first_error,
+                               "a checkpoint file or folder ('clip-rn:/path/to/RN101.pt' in the preset)"))
 
 
 def load_clip_resnet(source: str, image: bool = True, text: bool = True) -> CLIPResNet:
@@ -288,10 +287,13 @@ class CLIPResNetImage(TrainableImageBackbone):
     def __init__(self, source: str, label: str | None = None):
         self.net = load_clip_resnet(source, text=False)
         cfg = self.net.cfg
-        self.prep = clip_prep(cfg.image_resolution)
-        self.id = f"clip-rn:{label or source}@{self.prep.tag()}"
+        self.transform = CLIPTransform(cfg.image_resolution)
+        self.id = f"clip-rn:{label or source}@{self.transform.tag()}"
         g = cfg.image_resolution // 16
         self.outputs = {"pooled": (1, cfg.embed_dim), "grid": (g * g, cfg.vision_width * 16)}
+
+    def preprocess(self, batch: list) -> torch.Tensor:
+        return self.transform(batch)
 
     def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
         pooled, grid = self.net.encode_image(pixels)
@@ -322,8 +324,6 @@ class CLIPResNetText(Backbone):
 
 def _tokenizer(where: str, checkpoint: Path, vocab_size: int):
     from transformers import CLIPTokenizer
-
-    from spom.encoders.hf_vision import quiet_transformers
 
     quiet_transformers()
     folder = Path(where)

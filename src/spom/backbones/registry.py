@@ -1,5 +1,6 @@
 """One interface for every frozen backbone: images or texts in, named token tensors out.
 
+    from spom.backbones import create_backbone
     bb = create_backbone("efficientnet-lite0")
     bb.encode([rgb, rgb])  # {"pooled": (2, 1, 1280), "grid": (2, 196, 112)}
 
@@ -7,10 +8,14 @@ A backbone's `id` names the weights and the preprocessing, so cached features ar
 Names are registered with @register; families that take an argument register a prefix with
 @register_prefix, e.g. "hf-text:<model id or folder>" loads any Hugging Face BERT-family /
 sentence-transformers encoder through `from_pretrained`.
+
+This module imports no family: each family module registers itself when imported, and the
+package `spom.backbones` imports them all (as timm does), so callers import from the package.
 """
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Callable
 
 import torch
@@ -18,7 +23,7 @@ import torch
 from spom.errors import SpomError
 
 
-class Backbone:
+class Backbone(ABC):
     id: str  # weights + preprocessing, e.g. "efficientnet-lite0/imagenet@224-bilinear-m127s128"
     kind: str  # "image" or "text"
     # output name → (tokens, dim); text outputs with tokens > 1 come with a "<name>_mask".
@@ -26,9 +31,10 @@ class Backbone:
 
     trainable: bool = False  # see TrainableImageBackbone
 
-    @torch.no_grad()
+    @abstractmethod
     def encode(self, batch: list) -> dict[str, torch.Tensor]:
-        raise NotImplementedError
+        """A batch of RGB uint8 arrays (image backbones) or strings (text backbones) → outputs,
+        computed without gradients."""
 
 
 class TrainableImageBackbone(Backbone):
@@ -39,17 +45,18 @@ class TrainableImageBackbone(Backbone):
     kind = "image"
     trainable = True
     net: torch.nn.Module
-    prep: Callable[[list], torch.Tensor]  # RGB uint8 arrays → the pixel tensor forward_batch takes
+
+    @abstractmethod
+    def preprocess(self, batch: list) -> torch.Tensor:
+        """RGB uint8 arrays → the pixel tensor forward_batch takes."""
+
+    @abstractmethod
+    def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Differentiable outputs of a preprocessed batch."""
 
     @torch.no_grad()
     def encode(self, batch: list) -> dict[str, torch.Tensor]:
         return self.forward_batch(self.preprocess(batch))
-
-    def preprocess(self, batch: list) -> torch.Tensor:
-        return self.prep(batch)
-
-    def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
-        raise NotImplementedError
 
 
 _REGISTRY: dict[str, Callable[[], Backbone]] = {}
@@ -73,17 +80,11 @@ def register_prefix(prefix: str):
 
 
 def available_backbones() -> list[str]:
-    _load_builtin()
     return sorted(_REGISTRY) + [f"{p}:<model id or folder>" for p in sorted(_PREFIXES)]
 
 
-def _load_builtin() -> None:
-    # Importing the modules registers their backbones; no weights are loaded until create_backbone.
-    from spom.encoders import clip_resnet, efficientnet, embedding_api, hf_vision, text  # noqa: F401
-
-
 def create_backbone(name: str) -> Backbone:
-    _load_builtin()
+    """Nothing is loaded until here: the factory reads the weights."""
     prefix, sep, arg = name.partition(":")
     if sep and prefix in _PREFIXES:
         if not arg:
