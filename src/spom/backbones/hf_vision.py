@@ -71,7 +71,10 @@ def image_processor(name_or_path: str, family_class: str, defaults: dict):
 
 
 def processor_settings(processor) -> dict:
-    return {k: v for k, v in processor.to_dict().items() if k not in _NOT_SETTINGS and not k.startswith("_")}
+    """What the processor does to an image. Unset options (None) are left out, so an option that
+    a later transformers adds, unset, does not change the backbone id."""
+    return {k: v for k, v in processor.to_dict().items()
+            if k not in _NOT_SETTINGS and not k.startswith("_") and v is not None}
 
 
 def output_size(settings: dict) -> tuple[int, int] | None:
