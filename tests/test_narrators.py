@@ -182,6 +182,33 @@ def test_bad_narrator_specs():
         create_narrator("hf:x", base_url="http://127.0.0.1:1")
 
 
+def test_a_family_registers_itself(monkeypatch):
+    """A new narrator family is one class: register_narrator, from_spec and describe."""
+    from spom.narration import narrator as registry
+
+    monkeypatch.setattr(registry, "_FAMILIES", dict(registry._FAMILIES))
+
+    @registry.register_narrator("echo")
+    class Echo(registry.Narrator):
+        spec_form = "echo:<word>"
+
+        def __init__(self, word):
+            self.id, self.word = f"echo:{word}", word
+
+        @classmethod
+        def from_spec(cls, spec, name, base_url, api_key_env, policy, decoding):
+            return cls(name)
+
+        def describe(self, image, prompt):
+            return f"{self.word}: {prompt}"
+
+    assert create_narrator("echo:hi").describe(None, "p") == "hi: p"
+    with pytest.raises(SpomError, match=r"expected hf:<model id or folder>, openai:<model>, gemini:<model> or echo:<word>"):
+        create_narrator("nope:x")
+    with pytest.raises(TypeError):  # describe is a declared hook, not a convention
+        type("Mute", (registry.Narrator,), {"spec_form": "m", "from_spec": classmethod(lambda *a: None)})()
+
+
 # --- local Hugging Face vision-language models: tiny random ones, saved and loaded from disk ---
 
 def _tokenizer():
