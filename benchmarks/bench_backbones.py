@@ -155,7 +155,8 @@ def child(spec: str, reps_json: str) -> None:
 
 
 def measure(spec: str, reps: dict) -> dict:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT / "benchmarks")}
+    path = os.pathsep.join(p for p in (str(ROOT / "benchmarks"), os.environ.get("PYTHONPATH")) if p)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": path}  # the caller's spom, if it set one
     r = subprocess.run([sys.executable, __file__, "--child", spec, json.dumps(reps)], capture_output=True,
                        text=True, env=env, timeout=3600)
     if r.returncode != 0:
