@@ -82,8 +82,8 @@ def save_models(folder: Path, quick: bool) -> dict[str, str]:
     from transformers import (BertConfig, BertModel, BertTokenizerFast, BitImageProcessorPil, Dinov2Config,
                               Dinov2Model, ViTConfig, ViTImageProcessorPil, ViTModel)
 
-    from spom.encoders.clip_resnet import CLIPResNet, CLIPResNetConfig, _bytes_to_unicode
-    from spom.encoders.hf_vision import quiet_transformers
+    from spom.backbones.clip_resnet import CLIPResNet, CLIPResNetConfig, _bytes_to_unicode
+    from spom.backbones.hf import quiet_transformers
 
     quiet_transformers()
     torch.manual_seed(0)
@@ -130,7 +130,7 @@ def child(spec: str, reps_json: str) -> None:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from spom.encoders import create_backbone
+    from spom.backbones import create_backbone
 
     reps = {int(k): v for k, v in json.loads(reps_json).items()}
     bb = create_backbone(spec)
@@ -155,7 +155,8 @@ def child(spec: str, reps_json: str) -> None:
 
 
 def measure(spec: str, reps: dict) -> dict:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT / "benchmarks")}
+    path = os.pathsep.join(p for p in (str(ROOT / "benchmarks"), os.environ.get("PYTHONPATH")) if p)
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": path}  # the caller's spom, if it set one
     r = subprocess.run([sys.executable, __file__, "--child", spec, json.dumps(reps)], capture_output=True,
                        text=True, env=env, timeout=3600)
     if r.returncode != 0:

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from fake_api import EMBED_DIM, FakeAPI, Rule, embedding, image_of, prompt_of
+from spom.backbones import create_backbone
 from spom.cli import main
 from spom.data.layout import read_dataset
-from spom.encoders import create_backbone
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
 from spom.features.extract import encode_cached
@@ -97,14 +97,14 @@ def refuse(*a, **k):
 socket.socket.connect = refuse
 socket.create_connection = refuse
 import spom, spom.cli
-from spom.encoders import create_backbone
-from spom.encoders.narrators import create_narrator
-from spom.representation.pool import BackbonePool as Encoders
+from spom.backbones import create_backbone
+from spom.narration import create_narrator
+from spom.representation.pool import BackbonePool
 from spom.representation import RepresentationConfig
 bb = create_backbone("openai-embed:text-embedding-3-large")
 rep = RepresentationConfig(sr=[], nr=["openai-embed:text-embedding-3-large:pooled"], language=[],
                            narrator="openai:gpt-4o")
-assert Encoders(rep).ids()["openai-embed:text-embedding-3-large"] == bb.id
+assert BackbonePool(rep).ids()["openai-embed:text-embedding-3-large"] == bb.id
 create_narrator("openai:gpt-4o"); create_narrator("gemini:gemini-2.5-flash")
 print("ok")
 """
@@ -198,10 +198,10 @@ def test_narrative_missing_is_zero_nr_features_and_counted(api):
     from spom.data.episode import Episode
     from spom.representation import RepresentationConfig
     from spom.representation.assemble import build_features, episode_features
-    from spom.representation.pool import BackbonePool as Encoders
+    from spom.representation.pool import BackbonePool
 
     src = f"openai-embed:{MODEL}:pooled"
-    enc = Encoders(RepresentationConfig(sr=["efficientnet-lite0:pooled"], nr=[src], language=[src]))
+    enc = BackbonePool(RepresentationConfig(sr=["efficientnet-lite0:pooled"], nr=[src], language=[src]))
     imgs = [np.full((16, 16, 3), v, np.uint8) for v in (10, 200)]
     t = build_features(enc, ["open the drawer"] * 2, imgs, imgs[::-1], [True, False],
                        [("in the image, a drawer.", None), (None, "in the image, an open drawer.")],

@@ -10,11 +10,10 @@ import pytest
 from PIL import Image
 
 from fake_api import FakeAPI, Rule, description, image_of, prompt_of
-from spom.encoders.http import ApiError, RetryPolicy
-from spom.encoders.narrators import (PAPER_PROMPT, Decoding, NarrationError, create_narrator,
-                                     narrative_prompt)
+from spom.apiclient import ApiError, RetryPolicy
 from spom.errors import SpomError
-from spom.features.narratives import NarrativeCache, narrate_images
+from spom.narration import PAPER_PROMPT, Decoding, NarrationError, create_narrator, narrative_prompt
+from spom.narration.cache import NarrativeCache, narrate_images
 
 FAST = RetryPolicy(attempts=4, backoff_s=0.01, max_wait_s=2.0, timeout_s=5.0)
 
@@ -183,6 +182,33 @@ def test_bad_narrator_specs():
         create_narrator("hf:x", base_url="http://127.0.0.1:1")
 
 
+def test_a_family_registers_itself(monkeypatch):
+    """A new narrator family is one class: register_narrator, from_spec and describe."""
+    from spom.narration import narrator as registry
+
+    monkeypatch.setattr(registry, "_FAMILIES", dict(registry._FAMILIES))
+
+    @registry.register_narrator("echo")
+    class Echo(registry.Narrator):
+        spec_form = "echo:<word>"
+
+        def __init__(self, word):
+            self.id, self.word = f"echo:{word}", word
+
+        @classmethod
+        def from_spec(cls, spec, name, base_url, api_key_env, policy, decoding):
+            return cls(name)
+
+        def describe(self, image, prompt):
+            return f"{self.word}: {prompt}"
+
+    assert create_narrator("echo:hi").describe(None, "p") == "hi: p"
+    with pytest.raises(SpomError, match=r"expected hf:<model id or folder>, openai:<model>, gemini:<model> or echo:<word>"):
+        create_narrator("nope:x")
+    with pytest.raises(TypeError):  # describe is a declared hook, not a convention
+        type("Mute", (registry.Narrator,), {"spec_form": "m", "from_spec": classmethod(lambda *a: None)})()
+
+
 # --- local Hugging Face vision-language models: tiny random ones, saved and loaded from disk ---
 
 def _tokenizer():
@@ -256,7 +282,7 @@ def test_local_model_errors_are_one_line(tmp_path, images):
 def test_retry_after_forms():
     import email.utils
 
-    from spom.encoders.http import _retry_after
+    from spom.apiclient import _retry_after
 
     soon = email.utils.formatdate(time.time() + 30, usegmt=True)
     assert _retry_after({"Retry-After": "2.5"}) == 2.5

@@ -56,7 +56,7 @@ def test_checkpoint_from_other_version_or_incomplete(trained_run, tmp_path):
     (bad / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(SpomError, match="format version 99"):
         LambdaRepformer.from_pretrained(bad)
-    cfg["format_version"] = 1
+    cfg["format_version"] = 2
     cfg["backbones"]["efficientnet-lite0"] = "efficientnet-lite0/other-preprocessing"
     (bad / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(SpomError, match="trained with backbone 'efficientnet-lite0/other"):

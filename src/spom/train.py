@@ -88,8 +88,11 @@ def fit_temperature(logits: torch.Tensor, labels: torch.Tensor) -> float:
 def swap_candidates(table: FeatureTable, tasks: list[str | None], k: int = 3) -> list[list[int]]:
     """For each sample, the k instructions nearest in language space (antonyms first) that are
     never a successful instruction of its task. Without task names, any other instruction."""
-    pooled = torch.stack([t.mean(1) for t in table.texts.values()], 0).mean(0)
-    pooled = F.normalize(pooled, dim=-1)
+    means = [t.mean(1) for t in table.texts.values()]
+    if len({m.shape[-1] for m in means}) == 1:  # one width: the sources' mean vector
+        pooled = F.normalize(torch.stack(means, 0).mean(0), dim=-1)
+    else:  # sources of different widths: each normalised, side by side
+        pooled = F.normalize(torch.cat([F.normalize(m, dim=-1) for m in means], -1), dim=-1)
     sim = pooled @ pooled.T
     good_for: dict[str | None, set[int]] = {}
     for i, task in enumerate(tasks):

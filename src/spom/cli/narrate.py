@@ -22,8 +22,8 @@ def register(sub) -> None:
 
 
 def run(a) -> None:
-    from spom.encoders.narrators import create_narrator
-    from spom.features.narratives import narrate_dataset
+    from spom.narration import create_narrator
+    from spom.narration.cache import narrate_dataset
 
     at_least("--workers", a.workers, 1)
     narrator = create_narrator(a.narrator, base_url=a.base_url, api_key_env=a.api_key_env)

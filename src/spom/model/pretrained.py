@@ -79,7 +79,7 @@ class PretrainedModel(nn.Module):
             raise SpomError(f"{where}: incomplete checkpoint config (field {e})") from None
         except SpomError as e:
             raise SpomError(f"{where}: {e}") from None
-        from spom.encoders.registry import create_backbone
+        from spom.backbones import create_backbone
 
         model = cls(decoder, layout, {n: create_backbone(n) for n in layout.fine_tuned})
         try:

@@ -101,7 +101,7 @@ def _narratives(pool: BackbonePool, instructions, befores, afters, narratives, c
             raise SpomError(f"sample {i}: narrative_before / narrative_after must be text or null")
     gaps = [(side, i) for side in (0, 1) for i in range(len(pairs)) if texts[side][i] is None]
     if gaps and pool.rep.narrator:
-        from spom.features.narratives import NarrativeCache, narrate_images, narrative_cache_dir
+        from spom.narration.cache import NarrativeCache, narrate_images, narrative_cache_dir
 
         ncache = NarrativeCache(narrative_cache_dir(cache.root)) if cache is not None else None
         images = [(befores, afters)[side][i] for side, i in gaps]

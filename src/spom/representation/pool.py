@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from spom.encoders.registry import Backbone, create_backbone
+from spom.backbones import Backbone, create_backbone
 from spom.errors import SpomError
 from spom.representation.config import RepresentationConfig
 from spom.representation.layout import TokenLayout
@@ -27,7 +27,7 @@ class BackbonePool:
 
     def narrator(self):
         if self._narrator is None:
-            from spom.encoders.narrators import create_narrator
+            from spom.narration import create_narrator
 
             self._narrator = create_narrator(self.rep.narrator)
         return self._narrator
