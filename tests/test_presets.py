@@ -77,6 +77,17 @@ def test_preset_file_overrides_its_base_and_resolves_relative_paths(tmp_path):
     ('[decoder]\nvariant = "fancy"\n', "field 'decoder.variant' must be one of"),
     ('base = "huge"\n', "field 'base' must name a built-in preset"),
     ('[decoder\nd_model = 3\n', "invalid TOML"),
+    # values checked by the config dataclasses themselves
+    ('[decoder]\nn_heads = 3\n', "field 'decoder.n_heads' must divide d_model (128) (got 3)"),
+    ('[decoder]\ndropout = 1.5\n', "field 'decoder.dropout' must be a number in [0, 1)"),
+    ('[decoder]\nd_model = 0\n', "field 'decoder.d_model' must be an integer of at least 1"),
+    ('[train]\noptimizer = "sgd"\n', "field 'train.optimizer' must be one of adam, adamw (got 'sgd')"),
+    ('[train]\nepochs = 0\n', "field 'train.epochs' must be an integer of at least 1"),
+    ('[train]\nbatch_size = 1\n', "field 'train.batch_size' must be an integer of at least 2"),
+    ('[train]\nlr = nan\n', "field 'train.lr' must be a positive number"),
+    ('[train]\nswap_augment = 2.0\n', "field 'train.swap_augment' must be a number in [0, 1)"),
+    ('[representation]\ngrid_pool = 0\n', "field 'representation.grid_pool' must be an integer of at least 1"),
+    ('[representation]\nsr = ["a:cls", "a:cls"]\n', "field 'representation.sr' lists a source twice"),
 ])
 def test_bad_preset_file_is_one_line_naming_field_and_file(text, message, tmp_path, synthetic_dataset, capsys):
     f = tmp_path / "bad.toml"
@@ -84,6 +95,57 @@ def test_bad_preset_file_is_one_line_naming_field_and_file(text, message, tmp_pa
     code, _, err = run(capsys, "train", "--data", synthetic_dataset, "--out", tmp_path / "r", "--preset", f)
     assert code == 2 and err.count("\n") == 1 and err.startswith(f"spom: error: preset file {f}: ")
     assert message in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_every_builtin_preset_is_a_toml_file_and_offline_is_the_dataclass_defaults():
+    from importlib import resources
+
+    files = sorted(f.name for f in (resources.files("spom") / "presets").iterdir() if f.name.endswith(".toml"))
+    assert files == sorted(f"{n}.toml" for n in preset_names())
+    assert get_preset("offline") == Preset()  # the file spells out the defaults; they cannot drift apart
+    for name in preset_names():  # a preset written out as a file reads back the same
+        p = get_preset(name)
+        assert get_preset(str(_written(p))) == p
+
+
+def _written(preset):
+    import tempfile
+    from pathlib import Path
+
+    path = Path(tempfile.mkdtemp()) / f"{preset.name}.toml"
+    path.write_text(preset.to_toml())
+    return path
+
+
+def test_set_changes_any_field_and_the_old_flags_are_aliases(synthetic_dataset, tmp_path, capsys):
+    from spom.presets import apply_settings
+
+    p = apply_settings(get_preset("offline"), ["decoder.d_model=64", "train.lr=1e-3", "decoder.attention=self",
+                                               'representation.sr=["efficientnet-lite0:grid"]', "train.unfreeze=[]"])
+    assert (p.decoder.d_model, p.train.lr, p.decoder.attention, p.representation.sr) == \
+        (64, 1e-3, "self", ["efficientnet-lite0:grid"])
+    assert p.decoder.n_heads == 4 and p.train.epochs == 30  # the rest from the preset
+    code, out, err = run(capsys, "train", "--data", synthetic_dataset, "--out", tmp_path / "run", "--cache",
+                         tmp_path / "cache", "--set", "decoder.d_model=32", "--set", "decoder.n_heads=2",
+                         "--set", "decoder.ff=64", "--set", "train.batch_size=8", "--epochs", "1",
+                         "--attention", "self")
+    assert code == 0, err
+    d = json.loads((tmp_path / "run/checkpoint/config.json").read_text())["preset"]
+    assert (d["decoder"]["d_model"], d["decoder"]["attention"], d["train"]["epochs"]) == (32, "self", 1)
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--set", "decoder.n_heads=3"], "--set: field 'decoder.n_heads' must divide d_model (128) (got 3)"),
+    (["--set", "decoder.wings=2"], "--set: unknown field 'decoder.wings'"),
+    (["--set", "model.d=2"], "--set 'model.d=2': unknown section 'model' (known: representation, decoder, train)"),
+    (["--set", "d_model=2"], "--set 'd_model=2': expected section.field=value"),
+    (["--set", "train.lr=fast"], "--set: field 'train.lr' must be a number (got 'fast')"),
+    (["--epochs", "0"], "--epochs: field 'train.epochs' must be an integer of at least 1 (got 0)"),
+])
+def test_bad_set_is_one_line_exit_2(argv, message, synthetic_dataset, tmp_path, capsys):
+    code, _, err = run(capsys, "train", "--data", synthetic_dataset, "--out", tmp_path / "r", *argv)
+    assert code == 2 and err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "r").exists()
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 
-from spom.errors import SpomError
+from spom.errors import require
 
 SLOTS = ("sr", "ar", "nr")
 
@@ -47,17 +47,15 @@ class RepresentationConfig:
     def __post_init__(self):
         for slot in (*SLOTS, "language"):
             sources = getattr(self, slot)
-            if not isinstance(sources, list) or not all(is_source(s) for s in sources):
-                raise SpomError(f'representation.{slot}: expected a list of "<backbone>:<output>" '
-                                f"strings (got {sources!r})")
-        image = self.sr + self.ar
-        twice = sorted({s for s in image if image.count(s) > 1} | {s for s in self.nr if self.nr.count(s) > 1})
-        if twice:
-            raise SpomError(f"representation: source {twice[0]!r} is listed twice")
-        if isinstance(self.grid_pool, bool) or not isinstance(self.grid_pool, int) or self.grid_pool < 1:
-            raise SpomError(f"representation.grid_pool: expected an integer of at least 1 (got {self.grid_pool!r})")
-        if self.narrator is not None and (not isinstance(self.narrator, str) or not self.narrator):
-            raise SpomError(f"representation.narrator: expected a narrator name (got {self.narrator!r})")
+            require(isinstance(sources, list) and all(is_source(s) for s in sources), f"representation.{slot}",
+                    'must be a list of "<backbone>:<output>" strings', sources)
+            require(len(set(sources)) == len(sources), f"representation.{slot}", "lists a source twice", sources)
+        both = sorted(set(self.sr) & set(self.ar))
+        require(not both, "representation.ar", "repeats an SR source", both)
+        require(isinstance(self.grid_pool, int) and not isinstance(self.grid_pool, bool) and self.grid_pool >= 1,
+                "representation.grid_pool", "must be an integer of at least 1", self.grid_pool)
+        require(self.narrator is None or (isinstance(self.narrator, str) and self.narrator != ""),
+                "representation.narrator", "must be a narrator name", self.narrator)
 
     def image_sources(self) -> list[str]:
         return self.sr + self.ar
