@@ -50,7 +50,7 @@ def end_to_end(tmp: Path, quick: bool) -> tuple[list, dict]:
     ds = read_dataset(synthetic_dataset(tmp / "data", counts))
     p = get_preset("offline")
     preset = dataclasses.replace(p, train=dataclasses.replace(p.train, epochs=1))
-    train_run(ds, tmp / "run", preset, cache_dir=tmp / "cache", progress=False, log=lambda *_: None)
+    train_run(ds, tmp / "run", preset, cache_dir=tmp / "cache", progress=False)
     eps = ds.all_episodes()
 
     colds = []

@@ -83,7 +83,7 @@ def trained_run(synthetic_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
     cache = tmp_path_factory.mktemp("cache")
     train_run(read_dataset(synthetic_dataset), out, tiny_preset(), seeds=(0, 1), cache_dir=cache,
-              progress=False, log=lambda *_: None)
+              progress=False)
     return out
 
 

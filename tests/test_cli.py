@@ -31,7 +31,10 @@ def test_predict_json_as_a_subprocess(trained_run, test_episode):
                         "--after", str(test_episode.after), "--json"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert set(out) == {"p_success", "success", "threshold", "representations"}
+    assert set(out) == {"p_success", "success", "threshold", "representations", "device"}
+    from spom.device import resolve_device
+
+    assert out["device"].startswith(str(resolve_device("auto").type)) and out["device"].endswith("fp32)")
     assert 0 <= out["p_success"] <= 1 and out["success"] == (out["p_success"] >= out["threshold"])
     assert out["representations"]["SR"] == ["efficientnet-lite0:pooled", "efficientnet-lite0:grid"]
 

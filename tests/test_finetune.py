@@ -122,7 +122,7 @@ def test_backbones_that_cannot_be_unfrozen_give_one_line_errors(tmp_path, capsys
     p = small_preset(sr=["mean-colour:pooled"])
     p = dataclasses.replace(p, train=dataclasses.replace(p.train, unfreeze=["mean-colour"]))
     with pytest.raises(SpomError, match="backbone 'mean-colour' cannot be unfrozen") as e:
-        train_run(read_dataset(data), tmp_path / "run", p, cache_dir=tmp_path / "c", log=lambda *_: None)
+        train_run(read_dataset(data), tmp_path / "run", p, cache_dir=tmp_path / "c")
     assert "\n" not in str(e.value) and not (tmp_path / "run").exists()
     code = main(["train", "--data", str(data), "--out", str(tmp_path / "r2"), "--unfreeze", "minilm-l6"])
     err = capsys.readouterr().err.strip().splitlines()
@@ -161,7 +161,7 @@ def test_hf_vit_fine_tunes_through_spom_train(tmp_path):
     data = write_synthetic(tmp_path / "data", counts=(("train", 8), ("valid", 4)))
     p = small_preset(sr=[f"{vit}:cls", f"{vit}:grid"])
     p = dataclasses.replace(p, train=dataclasses.replace(p.train, unfreeze=[vit]))
-    train_run(read_dataset(data), tmp_path / "run", p, cache_dir=tmp_path / "c", log=lambda *_: None, progress=False)
+    train_run(read_dataset(data), tmp_path / "run", p, cache_dir=tmp_path / "c", progress=False)
     state = load_file(str(tmp_path / "run/checkpoint/model.safetensors"))
     tuned = {k: v for k, v in state.items() if k.startswith("nets.")}
     pretrained = create_backbone(vit).net.state_dict()

@@ -91,7 +91,7 @@ def test_narratives_in_the_data_fill_the_nr_slot(tmp_path):
 
     data = write_synthetic(tmp_path / "nr", counts=(("train", 12), ("valid", 6)), narratives=True)
     summary = train_run(read_dataset(data), tmp_path / "run", tiny_preset(epochs=1), cache_dir=tmp_path / "c",
-                        progress=False, log=lambda *_: None)
+                        progress=False)
     assert summary["representations"]["NR"] == ["minilm-l6:pooled"]
     pred = spom.load(tmp_path / "run")
     assert pred.representations["NR"] == ["minilm-l6:pooled"]

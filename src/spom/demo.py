@@ -21,7 +21,8 @@ DEMO_EPISODES = 1200
 DEMO_SEEDS = (0, 1, 2)
 
 
-def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = None) -> dict:
+def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = None, device="auto",
+             precision: str = "fp32") -> dict:
     from spom.data.metaworld import build_metaworld
     from spom.experiment import train_run
     from spom.predict import Predictor
@@ -36,7 +37,8 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     if epochs:
         preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs))
     summary = train_run(ds, out, preset, seeds=seeds,
-                        variants=("contrastive", "after_only", "instruction_only"), cache_dir=out / "cache")
+                        variants=("contrastive", "after_only", "instruction_only"), cache_dir=out / "cache",
+                        device=device, precision=precision)
     print(f"\nSP-MW test split, {len(ds.split('test'))} episodes, mean ± std over seeds {list(seeds)}:")
     for entry in summary["models"].values():
         print(f"  {entry['name']:<18} accuracy {format_mean_std(entry['test_accuracy'])}   "
@@ -47,16 +49,18 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
         print(f"paired, over seeds: {c['only_a_correct']} test episodes right only for {c['a']}, "
               f"{c['only_b_correct']} only for {c['b']} (exact McNemar p = {c['p_value']:.2g})")
 
-    pred = Predictor.load(out / "checkpoint")
+    pred = Predictor.load(out / "checkpoint", device, precision)
     test = ds.split("test")
     ep = next((e for e in test if e.failure_mode == "instruction_swap"), test[0])
     p = pred.predict(ep.instruction, ep.before, ep.after)
     print(f"example: {ep.id} '{ep.instruction}' (task {ep.task}, actually "
           f"{'success' if ep.label else ep.failure_mode}) → P(success) = {p:.3f}")
+    print(f"device: {pred.device}")
     print(f"representations used: SR {pred.representations['SR']}, AR {pred.representations['AR'] or 'none'}, "
           f"NR {pred.representations['NR'] or 'none'}, language {pred.representations['language']}")
 
     report = {**main["selected_test"], "model": main["name"], "representations": summary["representations"],
+              "device": summary["device"],
               "swap_accuracy": swap_accuracy(main["selected_test"]),
               "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "valid_accuracy")
                         if k in entry} for name, entry in summary["models"].items()},

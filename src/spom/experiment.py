@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from spom.atomic import atomic_write_json, copy_dir
+from spom.device import describe
 from spom.data.layout import Dataset, fingerprint
 from spom.errors import SpomError
 from spom.evaluate import episode_report, save_report, swap_accuracy
@@ -17,6 +18,7 @@ from spom.metrics import mcnemar, mean_std
 from spom.presets import Preset
 from spom.representation.assemble import episode_features
 from spom.representation.pool import BackbonePool
+from spom.runlog import EpochLog, log
 from spom.train import fit, predict_logits, probs_from_logits
 
 THRESHOLD = 0.5
@@ -50,7 +52,9 @@ def cost_warning(names: list[str], n_train: int, n_valid: int, epochs: int, seed
 
 
 def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrastive",), cache_dir=None,
-              progress: bool = True, log=print) -> dict:
+              progress: bool = True, device="cpu", precision: str = "fp32", log_to=()) -> dict:
+    """Train every (variant, seed) on `device` at `precision`; log_to: extra epoch sinks
+    ("tensorboard") besides RUN/metrics.jsonl."""
     out = Path(out)
     for required in ("train", "valid"):  # say so before any work
         unlabelled = [e.id for e in ds.split(required) if e.label is None]
@@ -58,59 +62,66 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             raise SpomError(f"{ds.root}: {required} episode {unlabelled[0]} has no label "
                             "('succeeded' is null); unlabelled data serves predict and eval --no-labels")
     preset = resolve_representation(preset, ds)
-    pool = BackbonePool(preset.representation, preset.train.unfreeze)
+    pool = BackbonePool(preset.representation, preset.train.unfreeze, device=device, precision=precision)
     if preset.train.unfreeze:
         pool.check_fine_tunable()
-        log(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
+        log.warning(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
                          preset.train.epochs, len(seeds)))
     tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress, pool=pool)
-    log(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"
+    log.info(f"device: {describe(pool.device, precision)}")
+    log.info(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"
         + (f", {cache.stats['corrupt']} corrupt entries recomputed" if cache.stats["corrupt"] else ""))
     if preset.representation.nr:
         missing = sum(t.narratives_missing for t in tables.values())
-        log(f"narratives: {missing} of {2 * sum(len(t) for t in tables.values())} images have none "
+        log.info(f"narratives: {missing} of {2 * sum(len(t) for t in tables.values())} images have none "
             "(narrative missing: zero NR features)")
     train_tasks = [e.task for e in ds.split("train")]
     test_eps = ds.splits.get("test")
     meta_base = {"backbones": pool.ids(), "threshold": THRESHOLD,
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
     summary = {"preset": preset.name, "representations": preset.representation.used(preset.train.unfreeze),
-               "seeds": list(seeds), "models": {}}
-    test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
-    for variant in variants:
-        decoder = dataclasses.replace(preset.decoder, variant=variant)
-        vpreset = dataclasses.replace(preset, decoder=decoder)
-        vdir = out if variant == "contrastive" else out / variant
-        runs = []
-        for seed in seeds:
-            tcfg = dataclasses.replace(preset.train, seed=seed)
-            model, hist = fit(decoder, tcfg, tables["train"], tables["valid"], train_tasks, progress,
-                              desc=f"{VARIANT_NAMES[variant]} seed {seed}", pool=pool)
-            run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
-                   "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
+               "device": describe(pool.device, precision), "seeds": list(seeds), "models": {}}
+    epochs = EpochLog(out, log_to)
+    try:
+        test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
+        for variant in variants:
+            decoder = dataclasses.replace(preset.decoder, variant=variant)
+            vpreset = dataclasses.replace(preset, decoder=decoder)
+            vdir = out if variant == "contrastive" else out / variant
+            runs = []
+            for seed in seeds:
+                tcfg = dataclasses.replace(preset.train, seed=seed)
+                model, hist = fit(decoder, tcfg, tables["train"], tables["valid"], train_tasks, progress,
+                                  desc=f"{VARIANT_NAMES[variant]} seed {seed}", pool=pool, device=pool.device,
+                                  precision=precision, on_epoch=epochs.writer(variant, seed))
+                run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
+                       "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
+                if test_eps:
+                    probs = probs_from_logits(predict_logits(model, tables["test"], precision=precision),
+                                              hist["temperature"])
+                    run["test"] = episode_report(test_eps, probs, THRESHOLD)
+                    test_probs[variant, seed] = probs
+                ckpt = model.save_pretrained(vdir / f"seed{seed}" / "checkpoint",
+                                             dataclasses.replace(vpreset, train=tcfg).to_dict(),
+                                             {**meta_base, "temperature": hist["temperature"],
+                                              "history": hist["history"], "metrics": dict(run)})
+                run["checkpoint"] = str(ckpt)
+                runs.append(run)
+            best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
+            copy_dir(best["checkpoint"], vdir / "checkpoint")
+            entry = {"name": VARIANT_NAMES[variant], "selected_seed": best["seed"],
+                     "valid_accuracy": mean_std([r["valid_accuracy"] for r in runs]),
+                     "runs": [{k: v for k, v in r.items() if k != "test"} for r in runs]}
             if test_eps:
-                probs = probs_from_logits(predict_logits(model, tables["test"]), hist["temperature"])
-                run["test"] = episode_report(test_eps, probs, THRESHOLD)
-                test_probs[variant, seed] = probs
-            ckpt = model.save_pretrained(vdir / f"seed{seed}" / "checkpoint",
-                                         dataclasses.replace(vpreset, train=tcfg).to_dict(),
-                                         {**meta_base, "temperature": hist["temperature"],
-                                          "history": hist["history"], "metrics": dict(run)})
-            run["checkpoint"] = str(ckpt)
-            runs.append(run)
-        best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
-        copy_dir(best["checkpoint"], vdir / "checkpoint")
-        entry = {"name": VARIANT_NAMES[variant], "selected_seed": best["seed"],
-                 "valid_accuracy": mean_std([r["valid_accuracy"] for r in runs]),
-                 "runs": [{k: v for k, v in r.items() if k != "test"} for r in runs]}
-        if test_eps:
-            entry["test_accuracy"] = mean_std([r["test"]["accuracy"] for r in runs])
-            swaps = [swap_accuracy(r["test"]) for r in runs]
-            if None not in swaps:
-                entry["test_swap_accuracy"] = mean_std(swaps)
-            entry["selected_test"] = best["test"]
-            save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
-        summary["models"][variant] = entry
+                entry["test_accuracy"] = mean_std([r["test"]["accuracy"] for r in runs])
+                swaps = [swap_accuracy(r["test"]) for r in runs]
+                if None not in swaps:
+                    entry["test_swap_accuracy"] = mean_std(swaps)
+                entry["selected_test"] = best["test"]
+                save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
+            summary["models"][variant] = entry
+    finally:
+        epochs.close()
     if test_eps and "contrastive" in variants:
         summary["comparisons"] = paired_comparisons(test_probs, [e.label for e in test_eps], variants, seeds)
     atomic_write_json(out / "train_report.json", summary)

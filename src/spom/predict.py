@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from spom.device import describe
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
 from spom.model.repformer import LambdaRepformer
@@ -15,20 +16,24 @@ from spom.train import predict_logits, probs_from_logits
 
 
 class Predictor:
-    def __init__(self, model: LambdaRepformer):
+    def __init__(self, model: LambdaRepformer, precision: str = "fp32"):
         self.model = model
+        self.precision = precision
         self.config = model.config
         self.preset = Preset.from_dict(self.config["preset"])
         self.threshold = float(self.config.get("threshold", 0.5))
         self.temperature = float(self.config.get("temperature", 1.0))
         # Fine-tuned backbones run inside the model (on pixels), with the checkpoint's weights.
-        self.pool = BackbonePool(self.preset.representation, model.layout.fine_tuned, model.layout)
+        self.pool = BackbonePool(self.preset.representation, model.layout.fine_tuned, model.layout,
+                                 model.device, precision)
 
     @classmethod
-    def load(cls, path) -> "Predictor":
-        model = LambdaRepformer.from_pretrained(path)
+    def load(cls, path, device="auto", precision: str = "fp32") -> "Predictor":
+        """device: auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps; precision: fp32,
+        bf16 or fp16 (autocast of backbones and decoder)."""
+        model = LambdaRepformer.from_pretrained(path, device)
         try:
-            pred = cls(model)
+            pred = cls(model, precision)
         except (KeyError, TypeError) as e:
             raise SpomError(f"{path}: incomplete checkpoint config (field {e})") from None
         except SpomError as e:
@@ -45,11 +50,16 @@ class Predictor:
                                 f"this installation gives {have.get(name)!r}")
 
     @property
+    def device(self) -> str:
+        """What ran the model, e.g. "cpu (fp32)", "cuda:0 (NVIDIA H100, bf16)"."""
+        return describe(self.model.device, self.precision)
+
+    @property
     def representations(self) -> dict:
         return self.config["representations"]
 
     def _probs(self, table) -> np.ndarray:
-        return probs_from_logits(predict_logits(self.model, table), self.temperature)
+        return probs_from_logits(predict_logits(self.model, table, precision=self.precision), self.temperature)
 
     def predict_many(self, instructions: list[str], befores: list, afters: list,
                      narratives: list[tuple[str, str]] | None = None,

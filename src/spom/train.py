@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import math
 import random
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from spom.device import autocast, resolve_device
 from spom.errors import require
 from spom.model.repformer import DecoderConfig, LambdaRepformer
 from spom.representation.assemble import FeatureTable
@@ -63,13 +65,26 @@ def _number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def on_device(inputs: tuple, device: torch.device) -> tuple:
+    """A batch (table.batch) moved to the model's device; the table itself stays on the CPU."""
+    before, after, texts, mask = inputs
+    move = lambda d: {k: v.to(device, non_blocking=True) for k, v in d.items()}  # noqa: E731
+    return move(before), move(after), move(texts), mask.to(device, non_blocking=True)
+
+
 @torch.no_grad()
-def predict_logits(model: LambdaRepformer, table: FeatureTable, batch_size: int | None = None) -> torch.Tensor:
+def predict_logits(model: LambdaRepformer, table: FeatureTable, batch_size: int | None = None,
+                   precision: str = "fp32") -> torch.Tensor:
+    """Logits of every sample, on the CPU, computed on the model's device."""
     if batch_size is None:  # pixels run through a backbone: smaller batches bound the memory
         batch_size = 32 if table.layout.fine_tuned else 256
     model.eval()
-    out = [model(*table.batch(torch.arange(i, min(i + batch_size, len(table)))))
-           for i in range(0, len(table), batch_size)]
+    device = model.device
+    out = []
+    for i in range(0, len(table), batch_size):
+        with autocast(device, precision):
+            logits = model(*on_device(table.batch(torch.arange(i, min(i + batch_size, len(table)))), device))
+        out.append(logits.float().cpu())
     return torch.cat(out) if out else torch.zeros(0, 2)
 
 
@@ -127,27 +142,33 @@ def make_model(decoder: DecoderConfig, table: FeatureTable, pool: BackbonePool |
 
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
         train_tasks: list[str | None], progress: bool = True, desc: str = "train",
-        pool: BackbonePool | None = None) -> tuple[LambdaRepformer, dict]:
-    """Train one model; returns the best-validation-accuracy model and its history. With
-    fine-tuned backbones, the tables hold their pixels and the pool supplies the backbones."""
+        pool: BackbonePool | None = None, device="cpu", precision: str = "fp32",
+        on_epoch=None) -> tuple[LambdaRepformer, dict]:
+    """Train one model on `device` at `precision`; returns the best-validation-accuracy model
+    and its history. With fine-tuned backbones, the tables hold their pixels and the pool
+    supplies the backbones. on_epoch(record) is called after every epoch (metrics.jsonl)."""
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    model = make_model(decoder, train, pool)
+    device = resolve_device(device)
+    model = make_model(decoder, train, pool).to(device)  # initialised on the CPU: the same weights anywhere
     opt = make_optimizer(model, cfg)
+    # fp16 gradients underflow without loss scaling; bf16 and fp32 need none.
+    scaler = torch.amp.GradScaler(device.type, enabled=precision == "fp16")
     y = train.labels
     n_pos = float(y.sum())
     n_neg = float(len(y)) - n_pos
     # Inverse-frequency class weights N/N_c, counted after the expected swap relabelling.
     s = cfg.swap_augment
     counts = torch.tensor([n_neg + s * n_pos, (1 - s) * n_pos]).clamp(min=1.0)
-    weights = counts.sum() / counts
+    weights = (counts.sum() / counts).to(device)
     candidates = swap_candidates(train, train_tasks) if s > 0 else None
     best = {"valid_accuracy": -1.0, "epoch": -1}
     best_state = None
     history = []
-    bar = tqdm(range(cfg.epochs), desc=desc, unit="epoch", disable=not progress, leave=False)
+    bar = tqdm(range(cfg.epochs), desc=desc, unit="epoch", disable=None if progress else True, leave=False)
     for epoch in bar:
+        started = time.perf_counter()
         model.train()
         order = torch.from_numpy(rng.permutation(len(train)))
         total = 0.0
@@ -162,15 +183,20 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
                     if target[j] == 1 and candidates[i] and rng.random() < s:
                         instr[j] = candidates[i][rng.integers(len(candidates[i]))]
                         target[j] = 0
-            logits = model(*train.batch(idx, instr))
-            loss = F.cross_entropy(logits, target, weight=weights)
+            with autocast(device, precision):
+                logits = model(*on_device(train.batch(idx, instr), device))
+                loss = F.cross_entropy(logits.float(), target.to(device), weight=weights)
             opt.zero_grad()
-            loss.backward()
-            opt.step()
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
             total += loss.item() * len(idx)
-        val_logits = predict_logits(model, valid)
+        val_logits = predict_logits(model, valid, precision=precision)
         val_acc = float((val_logits.argmax(1) == valid.labels).float().mean())
         history.append({"epoch": epoch, "loss": total / len(train), "valid_accuracy": val_acc})
+        if on_epoch is not None:
+            on_epoch({**history[-1], "lr": opt.param_groups[0]["lr"],
+                      "seconds": round(time.perf_counter() - started, 3)})
         if val_acc > best["valid_accuracy"]:
             best = {"valid_accuracy": val_acc, "epoch": epoch}
             best_state = copy.deepcopy(model.state_dict())
@@ -178,5 +204,5 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     bar.close()
     model.load_state_dict(best_state)
     model.eval()
-    temperature = fit_temperature(predict_logits(model, valid), valid.labels)
+    temperature = fit_temperature(predict_logits(model, valid, precision=precision), valid.labels)
     return model, {"best": best, "history": history, "temperature": temperature}

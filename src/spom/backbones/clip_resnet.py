@@ -317,7 +317,7 @@ class CLIPResNetText(Backbone):
         # the end-of-text token. The causal mask makes what follows it irrelevant, so padding to
         # the longest text gives OpenAI's 77-token result at a fraction of the cost.
         enc = self.tokenizer(batch, padding=True, truncation=True, max_length=self.context,
-                             return_tensors="pt")
+                             return_tensors="pt").to(self.device)
         eot = enc["attention_mask"].sum(1) - 1
         return {"pooled": self.model.encode_text(enc["input_ids"], eot)[:, None, :]}
 

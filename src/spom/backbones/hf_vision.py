@@ -242,7 +242,8 @@ class HFCLIPText(_HFPairedText):
 
     @torch.no_grad()
     def encode(self, batch: list[str]) -> dict[str, torch.Tensor]:
-        enc = self.tokenizer(batch, padding=True, truncation=True, max_length=self.max_tokens, return_tensors="pt")
+        enc = self.tokenizer(batch, padding=True, truncation=True, max_length=self.max_tokens,
+                             return_tensors="pt").to(self.device)
         out = self.net(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"])
         return {"pooled": out.text_embeds[:, None, :]}
 
@@ -258,7 +259,7 @@ class HFSiglipText(_HFPairedText):
     def encode(self, batch: list[str]) -> dict[str, torch.Tensor]:
         # SigLIP was trained on texts padded to the full length, without an attention mask.
         enc = self.tokenizer(batch, padding="max_length", truncation=True, max_length=self.max_tokens,
-                             return_tensors="pt")
+                             return_tensors="pt").to(self.device)
         return {"pooled": self.net(input_ids=enc["input_ids"]).pooler_output[:, None, :]}
 
 

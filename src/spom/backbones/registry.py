@@ -30,6 +30,16 @@ class Backbone(ABC):
     outputs: dict[str, tuple[int, int]]
 
     trainable: bool = False  # see TrainableImageBackbone
+    device: torch.device = torch.device("cpu")  # where the weights are and the inputs go
+
+    def to(self, device) -> "Backbone":
+        """Move the weights (the `net`, or a two-tower `model`) to device; encode then runs there."""
+        self.device = torch.device(device)
+        for attr in ("net", "model"):
+            module = getattr(self, attr, None)
+            if isinstance(module, torch.nn.Module):
+                module.to(self.device)
+        return self
 
     @abstractmethod
     def encode(self, batch: list) -> dict[str, torch.Tensor]:
@@ -38,7 +48,7 @@ class Backbone(ABC):
 
 
 class TrainableImageBackbone(Backbone):
-    """An image backbone that can also be fine-tuned end to end (finetune.py): `net` holds the
+    """An image backbone that can also be fine-tuned end to end (inside the model, model/repformer.py): `net` holds the
     weights, `preprocess` is fixed (so computed once) and `forward_batch` is differentiable;
     encode is the two without gradients."""
 
@@ -56,7 +66,7 @@ class TrainableImageBackbone(Backbone):
 
     @torch.no_grad()
     def encode(self, batch: list) -> dict[str, torch.Tensor]:
-        return self.forward_batch(self.preprocess(batch))
+        return self.forward_batch(self.preprocess(batch).to(self.device))
 
 
 _REGISTRY: dict[str, Callable[[], Backbone]] = {}

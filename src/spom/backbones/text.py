@@ -45,7 +45,7 @@ class HFTextEncoder(Backbone):
     @torch.no_grad()
     def encode(self, batch: list[str]) -> dict[str, torch.Tensor]:
         enc = self.tokenizer(batch, padding="max_length", truncation=True,
-                             max_length=self.max_tokens, return_tensors="pt")
+                             max_length=self.max_tokens, return_tensors="pt").to(self.device)
         out = self.net(input_ids=enc["input_ids"], attention_mask=enc["attention_mask"])
         hidden = out.last_hidden_state
         mask = enc["attention_mask"].bool()

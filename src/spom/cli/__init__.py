@@ -14,6 +14,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="spom", description="Success prediction for robot manipulation "
                                 "(Contrastive λ-Repformer).")
+    p.add_argument("--quiet", action="store_true", help="print warnings and results only")
+    p.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING or ERROR")
     sub = p.add_subparsers(dest="command", required=True)
     for command in (data, train, evaluate, predict, narrate, demo, push):
         command.register(sub)
@@ -21,8 +23,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from spom import runlog
+
     args = build_parser().parse_args(argv)
     try:
+        runlog.configure(args.log_level or ("WARNING" if args.quiet else "INFO"))
         args.func(args)
     except SpomError as e:
         print(f"spom: error: {e}", file=sys.stderr)

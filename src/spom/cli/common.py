@@ -36,3 +36,10 @@ def split_csv(value: str | None) -> list[str] | None:
 def at_least(name: str, value: int, low: int) -> None:
     if value < low:
         raise SpomError(f"{name}: must be at least {low} (got {value})")
+
+
+def device_args(q) -> None:
+    """Where and at which precision the models of a command run (spom.device)."""
+    q.add_argument("--device", default="auto", help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps")
+    q.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
+                   help="autocast of backbones and decoder (fp16 training uses loss scaling)")

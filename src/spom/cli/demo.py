@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from spom.cli.common import device_args
+
 
 def register(sub) -> None:
     de = sub.add_parser("demo", help="the main job: build SP-MW, train, evaluate, predict")
@@ -9,10 +11,11 @@ def register(sub) -> None:
     de.add_argument("--episodes", type=int, default=None)
     de.add_argument("--seeds", type=int, nargs="+", default=None)
     de.add_argument("--epochs", type=int, default=None)
+    device_args(de)
     de.set_defaults(func=run)
 
 
 def run(a) -> None:
     from spom.demo import run_demo
 
-    run_demo(a.out, episodes=a.episodes, seeds=a.seeds, epochs=a.epochs)
+    run_demo(a.out, episodes=a.episodes, seeds=a.seeds, epochs=a.epochs, device=a.device, precision=a.precision)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from spom.cli.common import cache_dir, dataset_args, read_data
+from spom.cli.common import cache_dir, dataset_args, device_args, read_data
 from spom.errors import SpomError
 
 
@@ -15,6 +15,7 @@ def register(sub) -> None:
     ev.add_argument("--split", default="test")
     ev.add_argument("--report", required=True, help="JSON report path (PNGs are written next to it)")
     ev.add_argument("--no-labels", action="store_true", help="only predict; write p_success per episode")
+    device_args(ev)
     ev.set_defaults(func=run)
 
 
@@ -23,7 +24,7 @@ def run(a) -> None:
     from spom.features.cache import FeatureCache
     from spom.predict import Predictor
 
-    pred = Predictor.load(a.checkpoint)
+    pred = Predictor.load(a.checkpoint, a.device, a.precision)
     ds = read_data(a)
     episodes = ds.split(a.split)
     if not episodes:
@@ -34,7 +35,7 @@ def run(a) -> None:
                         "use --no-labels to only predict")
     probs = pred.predict_episodes(episodes, FeatureCache(cache_dir(a)))
     extra = {"representations": pred.representations, "checkpoint": str(a.checkpoint),
-             "data": str(a.data), "split": a.split}
+             "data": str(a.data), "split": a.split, "device": pred.device}
     if a.no_labels:
         save_predictions(a.report, episodes, probs, pred.threshold, extra)
         print(f"wrote predictions for {len(episodes)} episodes to {a.report}")
@@ -43,5 +44,5 @@ def run(a) -> None:
     files = save_report(report, a.report, episodes, probs)
     print(f"accuracy {report['accuracy']:.4f} (95% CI {report['accuracy_ci95'][0]:.4f}-"
           f"{report['accuracy_ci95'][1]:.4f}), auroc {report['auroc']}, ece {report['ece']:.4f}, n {report['n']}")
-    print(f"representations used: {json.dumps(pred.representations)}")
+    print(f"representations used: {json.dumps(pred.representations)}; device: {pred.device}")
     print("wrote " + ", ".join(str(f) for f in files))

@@ -18,6 +18,7 @@ def register(sub) -> None:
     na.add_argument("--split", nargs="+", default=None, help="splits to narrate (default: all)")
     na.add_argument("--workers", type=int, default=4, help="parallel API calls (a local model uses one)")
     na.add_argument("--retry-failed", action="store_true", help="ask again for images whose narration failed before")
+    na.add_argument("--device", default="auto", help="where a local (hf:) narrator runs: auto, cpu, cuda, cuda:N, mps")
     na.set_defaults(func=run)
 
 
@@ -26,7 +27,10 @@ def run(a) -> None:
     from spom.narration.cache import narrate_dataset
 
     at_least("--workers", a.workers, 1)
-    narrator = create_narrator(a.narrator, base_url=a.base_url, api_key_env=a.api_key_env)
+    from spom.device import resolve_device
+
+    narrator = create_narrator(a.narrator, base_url=a.base_url, api_key_env=a.api_key_env,
+                               device=resolve_device(a.device))
     ds = read_data(a)
     for s in a.split or []:
         ds.split(s)  # an unknown split is an error before any call

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from spom.cli.common import device_args
 from spom.errors import SpomError
 
 
@@ -16,6 +17,7 @@ def register(sub) -> None:
     pr.add_argument("--narrative-before", default=None)
     pr.add_argument("--narrative-after", default=None)
     pr.add_argument("--json", action="store_true")
+    device_args(pr)
     pr.set_defaults(func=run)
 
 
@@ -24,10 +26,10 @@ def run(a) -> None:
 
     if not a.instruction.strip():
         raise SpomError("--instruction: empty or whitespace-only instruction")
-    pred = Predictor.load(a.checkpoint)
+    pred = Predictor.load(a.checkpoint, a.device, a.precision)
     p = pred.predict(a.instruction, a.before, a.after, a.narrative_before, a.narrative_after)
     if a.json:
         print(json.dumps({"p_success": p, "success": p >= pred.threshold, "threshold": pred.threshold,
-                          "representations": pred.representations}))
+                          "representations": pred.representations, "device": pred.device}))
     else:
         print(f"{p:.4f}")

@@ -10,7 +10,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from spom.cli.common import cache_dir, dataset_args, read_data, split_csv
+from spom.cli.common import cache_dir, dataset_args, device_args, read_data, split_csv
 from spom.errors import SpomError
 
 # flag → the config field it sets (the same as --set field=value)
@@ -22,6 +22,9 @@ def register(sub) -> None:
     dataset_args(tr)
     tr.add_argument("--out", required=True)
     preset_args(tr)
+    device_args(tr)
+    tr.add_argument("--log-to", nargs="+", default=[], choices=["tensorboard"],
+                    help="also write every epoch's metrics there (RUN/metrics.jsonl is always written)")
     tr.add_argument("--seeds", type=int, nargs="+", default=[0])
     tr.add_argument("--slots", default=None, help="ablation: keep only these of sr,ar,nr (e.g. sr,ar)")
     tr.add_argument("--sr", default=None, help="ablation: the SR sources, e.g. clip-rn101:grid,vit-b16-in21k:cls")
@@ -67,12 +70,15 @@ def chosen_preset(a):
 
 
 def run(a) -> None:
+    from spom.device import resolve_device
     from spom.experiment import train_run
     from spom.metrics import format_mean_std
 
     preset = chosen_preset(a)
+    device = resolve_device(a.device)  # a missing device is an error before any work
     ds = read_data(a)
-    summary = train_run(ds, a.out, preset, seeds=a.seeds, cache_dir=cache_dir(a))
+    summary = train_run(ds, a.out, preset, seeds=a.seeds, cache_dir=cache_dir(a), device=device,
+                        precision=a.precision, log_to=a.log_to)
     m = summary["models"]["contrastive"]
     line = f"valid accuracy {format_mean_std(m['valid_accuracy'])}"
     if "test_accuracy" in m:

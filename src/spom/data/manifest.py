@@ -131,7 +131,7 @@ def import_manifest(manifest, out, link: bool = False, default_split: str = "tes
     card = {"name": manifest.stem, "source": "manifest", "build": build}
     with resumable_build(out, card, "holds another import (other manifest, contents or options); "
                          "use another --out folder", link=link) as writer:
-        for i, r in enumerate(tqdm(rows, desc="import", unit="episode", disable=not progress)):
+        for i, r in enumerate(tqdm(rows, desc="import", unit="episode", disable=None if progress else True)):
             name = f"episode{i}"
             if not writer.has(name):
                 writer.write(name, r.split, r.instruction, r.before, r.after, r.label,

@@ -170,7 +170,7 @@ def _scan(source: Source, out: Path, progress: bool) -> list[SourceEpisode]:
     if episodes is not None:
         return episodes
     episodes = []
-    with tqdm(total=source.total(), desc="scan", unit="episode", disable=not progress) as bar:
+    with tqdm(total=source.total(), desc="scan", unit="episode", disable=None if progress else True) as bar:
         for ep in source.scan():
             episodes.append(ep)
             bar.update()
@@ -210,7 +210,7 @@ def build(source: Source, out, config: RecipeConfig, name: str, progress: bool =
         planned = plan(episodes, config, cleansed)
         todo = [p for p in planned if not writer.has(p.name)]
         bar = tqdm(total=len(planned), initial=len(planned) - len(todo), desc=name,
-                   unit="episode", disable=not progress)
+                   unit="episode", disable=None if progress else True)
         with bar:
             for p in todo:
                 images = source.frames(p.ep, picks_for(p.ep.steps, config.frames))

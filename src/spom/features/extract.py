@@ -1,13 +1,21 @@
-"""Batched feature extraction through the cache: only misses reach the backbone."""
+"""Batched feature extraction through the cache: only misses reach the backbone.
+
+The backbone runs on its device (Backbone.to) at the chosen precision; while it encodes one
+batch, a background thread decodes the next batch's images, so file reading and JPEG decoding
+overlap the compute. Features come back to the CPU and are stored as float16.
+"""
 
 from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from spom.data.images import load_rgb
 from spom.backbones import Backbone
+from spom.data.images import load_rgb
+from spom.device import autocast
 from spom.features.cache import FeatureCache, image_key, text_key
 
 # Features are stored as float16 (half the disk and RAM); masks stay boolean.
@@ -15,37 +23,64 @@ _STORE_DTYPE = np.float16
 
 
 def _to_store(t: torch.Tensor) -> np.ndarray:
-    a = t.numpy()
-    return a if a.dtype == np.bool_ else a.astype(_STORE_DTYPE)
+    if t.dtype == torch.bool:
+        return t.numpy()
+    return t.float().numpy().astype(_STORE_DTYPE)  # bf16 has no numpy type
+
+
+def cache_id(backbone: Backbone, precision: str = "fp32") -> str:
+    """The feature cache's key for a backbone: its id, and the precision when not fp32 (bf16
+    features differ from fp32 ones, so they never stand in for each other)."""
+    return backbone.id if precision == "fp32" else f"{backbone.id}|{precision}"
+
+
+def _prefetched(chunks: list, load):
+    """(chunk, load(chunk)) in order, the next chunk loading in a thread meanwhile."""
+    if not chunks:
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="spom-prefetch") as pool:
+        upcoming = pool.submit(load, chunks[0])
+        for i, chunk in enumerate(chunks):
+            batch = upcoming.result()
+            if i + 1 < len(chunks):
+                upcoming = pool.submit(load, chunks[i + 1])
+            yield chunk, batch
 
 
 def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
-                  batch_size: int = 16, progress: bool = True, desc: str | None = None) -> list[dict]:
+                  batch_size: int = 16, progress: bool = True, desc: str | None = None,
+                  precision: str = "fp32") -> list[dict]:
     """items: image paths / arrays / PIL images (image backbones) or strings (text backbones).
     Returns one {output name: array} per item, in order. Duplicate contents are encoded once."""
-    key_of = text_key if backbone.kind == "text" else image_key
+    text = backbone.kind == "text"
+    key_of = text_key if text else image_key
+    bid = cache_id(backbone, precision)
     keys = [key_of(it) for it in items]
     found: dict[str, dict] = {}
     todo: dict[str, object] = {}
     for key, it in zip(keys, items):
         if key in found or key in todo:
             continue
-        hit = cache.get(backbone.id, key) if cache is not None else None
+        hit = cache.get(bid, key) if cache is not None else None
         if hit is None:
             todo[key] = it
         else:
             found[key] = hit
     pending = list(todo.items())
+    chunks = [pending[i:i + batch_size] for i in range(0, len(pending), batch_size)]
+
+    def load(chunk):
+        return [it if text else load_rgb(it) for _, it in chunk]
+
     bar = tqdm(total=len(pending), desc=desc or f"features {backbone.id.split('@')[0]}",
-               unit="item", disable=not progress or not pending, leave=False)
-    for start in range(0, len(pending), batch_size):
-        chunk = pending[start:start + batch_size]
-        batch = [it if backbone.kind == "text" else load_rgb(it) for _, it in chunk]
-        out = backbone.encode(batch)
+               unit="item", disable=None if progress and pending else True, leave=False)
+    for chunk, batch in _prefetched(chunks, load):
+        with autocast(backbone.device, precision):
+            out = {name: t.cpu() for name, t in backbone.encode(batch).items()}
         for j, (key, _) in enumerate(chunk):
             arrays = {name: _to_store(t[j]) for name, t in out.items()}
             if cache is not None:
-                cache.put(backbone.id, key, arrays)
+                cache.put(bid, key, arrays)
             found[key] = arrays
         bar.update(len(chunk))
     bar.close()

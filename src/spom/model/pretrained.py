@@ -51,7 +51,8 @@ class PretrainedModel(nn.Module):
         config = {"format": FORMAT, "format_version": FORMAT_VERSION, "spom_version": __version__,
                   "preset": preset, "layout": self.layout.to_dict(),
                   "representations": rep.used(self.layout.fine_tuned), **meta}
-        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp / "model.safetensors"))
+        # on the CPU: a checkpoint loads on any device
+        save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, str(tmp / "model.safetensors"))
         atomic_write_json(tmp / "config.json", config)
         (tmp / "README.md").write_text(model_card(config), encoding="utf-8")
         replace_dir(tmp, folder)
@@ -59,8 +60,12 @@ class PretrainedModel(nn.Module):
         return folder
 
     @classmethod
-    def from_pretrained(cls, path):
-        """A checkpoint folder, a file in it, a run folder holding `checkpoint/`, or a Hub repo id."""
+    def from_pretrained(cls, path, device="cpu"):
+        """A checkpoint folder, a file in it, a run folder holding `checkpoint/`, or a Hub repo
+        id; the model on `device` (auto, cpu, cuda, cuda:N, mps)."""
+        from spom.device import resolve_device
+
+        device = resolve_device(device)
         folder = resolve(path)
         config = read_config(folder)
         weights = folder / "model.safetensors"
@@ -90,7 +95,7 @@ class PretrainedModel(nn.Module):
         except Exception as e:  # safetensors and torch raise several types for bad files
             raise SpomError(f"{weights}: weights do not match the checkpoint config ({str(e).splitlines()[0]})") from None
         model.config = config
-        return model.eval()
+        return model.to(device).eval()
 
     def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
         """Upload this model (saved as a checkpoint folder, with its card) to the Hub."""

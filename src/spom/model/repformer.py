@@ -182,6 +182,16 @@ class LambdaRepformer(PretrainedModel):
         self.backbones = {n: backbones[n] for n in layout.fine_tuned}
         self.nets = nn.ModuleDict({_key(n): bb.net for n, bb in self.backbones.items()})
 
+    @property
+    def device(self) -> torch.device:
+        return self.head[0].weight.device
+
+    def to(self, *args, **kwargs) -> "LambdaRepformer":
+        super().to(*args, **kwargs)
+        for bb in self.backbones.values():  # their nets moved with the module; inputs follow
+            bb.device = self.device
+        return self
+
     def train(self, mode: bool = True) -> "LambdaRepformer":
         # Fine-tuned backbones keep their pretrained BatchNorm statistics: batches of 32 (or
         # fewer) are too small to re-estimate them, so they always run in eval mode.

@@ -4,7 +4,7 @@ An entry holds the description, or the reason the narrator failed for that image
 entry): a later run neither re-asks a narrated image nor, unless told to retry failures, a failed
 one. Writes are atomic and happen as each answer arrives, so an interrupted run resumes where it
 stopped. An image whose narration failed has "narrative missing" (the paper's Narrative
-Deficiency case); `features/table.py` gives it zero NR features instead of aborting.
+Deficiency case); `representation/assemble.py` gives it zero NR features instead of aborting.
 
 The cache lives in the feature cache folder, under `narratives/`.
 """
@@ -123,7 +123,7 @@ def narrate_images(narrator: Narrator, images: list, instructions: list[str], ca
     if todo:
         narrator.check()
     bar = tqdm(total=len(todo), desc=f"narrate {narrator.id}", unit="image",
-               disable=not progress or not todo, leave=False)
+               disable=None if progress and todo else True, leave=False)
     try:
         if narrator.concurrent and workers > 1 and len(todo) > 1:
             with ThreadPoolExecutor(max_workers=workers) as pool:

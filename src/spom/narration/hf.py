@@ -30,6 +30,10 @@ class HFNarrator(Narrator):
         self._model = self._processor = None
         self._lock = threading.Lock()
 
+    def to(self, device) -> "HFNarrator":
+        self.device = str(device)  # used when the model loads (first describe)
+        return self
+
     @classmethod
     def from_spec(cls, spec, name, base_url, api_key_env, policy, decoding):
         if base_url:

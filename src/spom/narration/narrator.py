@@ -81,6 +81,10 @@ class Narrator(ABC):
     def describe(self, image, prompt: str) -> str:
         """One description. Raises NarrationError / ApiError (fatal or not) on failure."""
 
+    def to(self, device) -> "Narrator":
+        """Where a local model runs (an API narrator has nothing to move)."""
+        return self
+
     def check(self) -> None:
         """Called once before a batch of uncached calls: a missing key is one error, up front.
         Nothing to check by default."""
@@ -99,7 +103,8 @@ def register_narrator(family: str):
 
 
 def create_narrator(spec: str, base_url: str | None = None, api_key_env: str | None = None,
-                    policy: RetryPolicy | None = None, decoding: Decoding | None = None) -> Narrator:
+                    policy: RetryPolicy | None = None, decoding: Decoding | None = None,
+                    device=None) -> Narrator:
     """spec: "hf:<model id or folder>", "openai:<model>" or "gemini:<model>". decoding: a local
     model's settings (default: the paper's)."""
     family, sep, name = spec.partition(":")
@@ -107,4 +112,5 @@ def create_narrator(spec: str, base_url: str | None = None, api_key_env: str | N
         forms = [cls.spec_form for cls in _FAMILIES.values()]
         expected = ", ".join(forms[:-1]) + " or " + forms[-1] if len(forms) > 1 else "".join(forms)
         raise SpomError(f"narrator {spec!r}: expected {expected}")
-    return _FAMILIES[family].from_spec(spec, name, base_url, api_key_env, policy, decoding)
+    narrator = _FAMILIES[family].from_spec(spec, name, base_url, api_key_env, policy, decoding)
+    return narrator.to(device) if device is not None else narrator

@@ -57,7 +57,7 @@ def _pixels(backbone, images: list, progress, desc) -> torch.Tensor:
     (half the memory; train and predict both go through here, so they see the same values)."""
     chunks = range(0, len(images), 64)
     return torch.cat([backbone.preprocess([load_rgb(im) for im in images[i:i + 64]]).half()
-                      for i in tqdm(chunks, desc=desc, unit="batch", disable=not progress, leave=False)])
+                      for i in tqdm(chunks, desc=desc, unit="batch", disable=None if progress else True, leave=False)])
 
 
 def _image_slots(pool: BackbonePool, images: list, cache, progress, desc) -> dict[str, torch.Tensor]:
@@ -67,7 +67,8 @@ def _image_slots(pool: BackbonePool, images: list, cache, progress, desc) -> dic
         if name in pool.fine_tuned:
             out[pixel_key(name)] = _pixels(pool.get(name), images, progress, f"{desc} {name} pixels")
             continue
-        rows = encode_cached(pool.get(name), images, cache, progress=progress, desc=f"{desc} {name}")
+        rows = encode_cached(pool.get(name), images, cache, progress=progress, desc=f"{desc} {name}",
+                             precision=pool.precision)
         for src in rep.image_sources():
             bb, output = split_source(src)
             if bb == name:
@@ -80,7 +81,7 @@ def _text_sources(pool: BackbonePool, texts: list[str], sources: list[str], cach
     for src in sources:
         name, output = split_source(src)
         rows = encode_cached(pool.get(name), texts, cache, batch_size=64, progress=progress,
-                             desc=f"text {name}")
+                             desc=f"text {name}", precision=pool.precision)
         out[src] = _stack(rows, output)
         if f"{output}_mask" in rows[0]:
             masks.append(torch.from_numpy(np.stack([r[f"{output}_mask"] for r in rows])))

@@ -282,7 +282,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
         by_task = [[p for p in todo if p.task == t] for t in opts.tasks]
         units = [ps[i:i + _UNIT] for ps in by_task for i in range(0, len(ps), _UNIT)]
         bar = tqdm(total=episodes, initial=episodes - len(todo), desc="SP-MW", unit="episode",
-                   disable=not progress)
+                   disable=None if progress else True)
 
         def save(results):
             for r in results:
