@@ -7,11 +7,12 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-$(BIN)/.installed: pyproject.toml
+# Exact versions (torch==2.13.0, the CPU wheel, included) come from constraints.txt; pyproject.toml
+# keeps ranges for installs next to the user's own stack. Redone only when either file changes.
+$(BIN)/.installed: pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -c constraints.txt -e '.[test]'
 	touch $@
 
 .PHONY: install demo test bench

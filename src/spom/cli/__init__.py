@@ -7,6 +7,7 @@ import argparse
 import sys
 
 from spom.errors import SpomError
+from spom.version import __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -14,6 +15,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="spom", description="Success prediction for robot manipulation "
                                 "(Contrastive λ-Repformer).")
+    p.add_argument("--version", action="version", version=f"spom {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     for command in (data, train, evaluate, predict, narrate, demo, push):
         command.register(sub)

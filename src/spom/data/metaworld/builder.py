@@ -21,7 +21,7 @@ from tqdm import tqdm
 from spom.data.build import previous_build, resumable_build, rng
 from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import FAILURE_MODES, POLICY_FAILURES, Actor, degraded_rollout
-from spom.data.metaworld.sim import CAMERAS, Rollout, TaskEnv, quiet_simulator
+from spom.data.metaworld.sim import CAMERAS, Rollout, TaskEnv, quiet_simulator, require_simulator
 from spom.errors import SpomError
 
 # Experts that succeed reliably (≥ 18/20 seeds, success flag stable once reached; checked with
@@ -262,6 +262,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
                     frames=_check_int("frames", frames, 2, 1000))
     _check_int("episodes", episodes, 0, _MAX_EPISODES)
     _check_int("workers", workers, 1)
+    require_simulator()  # before the output folder is made or any worker started
     out = Path(out)
     build_options = {"recipe": RECIPE_VERSION, "tasks": list(opts.tasks),
                      "camera": cameras[0] if len(cameras) == 1 else list(cameras),

@@ -3,6 +3,7 @@ demand from the recorded states."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import warnings
 from dataclasses import dataclass
@@ -10,8 +11,21 @@ from typing import Callable
 
 import numpy as np
 
+from spom.errors import SpomError
+
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 SETTLE_STEPS = 10  # steps run after the first reported success before the label is read
+
+
+SIMULATOR = ("gymnasium", "metaworld", "mujoco")  # the `sim` extra (pyproject.toml)
+NO_SIMULATOR = "SP-MW needs the simulator: pip install 'spom[sim]'"
+
+
+def require_simulator() -> None:
+    """A one-line SpomError where the simulator, an optional extra, is not installed (looked up,
+    not imported: the parent of a parallel build never needs it loaded)."""
+    if any(importlib.util.find_spec(m) is None for m in SIMULATOR):
+        raise SpomError(NO_SIMULATOR)
 
 
 def quiet_simulator() -> None:
@@ -45,9 +59,13 @@ class TaskEnv:
     """One Meta-World v3 task: seeded resets, scripted rollouts, frames rendered on demand."""
 
     def __init__(self, task: str, size: int = 224, fast: bool = True):
-        import gymnasium as gym
-        import metaworld  # noqa: F401  (registers the Meta-World/* environments)
-        from metaworld.policies import ENV_POLICY_MAP
+        require_simulator()
+        try:
+            import gymnasium as gym
+            import metaworld  # noqa: F401  (registers the Meta-World/* environments)
+            from metaworld.policies import ENV_POLICY_MAP
+        except ModuleNotFoundError as e:  # installed, but one of its own dependencies is not
+            raise SpomError(f"{NO_SIMULATOR} (no module named {e.name!r})") from None
 
         # num_goals=1: MT1's pre-drawn goals are unused (every reset draws its own from the seed).
         self.env = gym.make("Meta-World/MT1", env_name=f"{task}-v3", num_goals=1,
