@@ -25,6 +25,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if hasattr(args, "threads"):  # subcommands that register runtime_args (cli/common.py)
+            from spom.threads import set_threads
+
+            set_threads(args.threads)
         args.func(args)
     except SpomError as e:
         print(f"spom: error: {e}", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""Arguments and steps several subcommands share: a dataset to read, a feature cache."""
+"""Arguments and steps several subcommands share: a dataset to read, a feature cache, threads."""
 
 from __future__ import annotations
 
@@ -11,6 +11,13 @@ def dataset_args(q) -> None:
     q.add_argument("--data", required=True, help="dataset folder (SP-RT-1 or SP-HSR layout)")
     q.add_argument("--strict", action="store_true", help="malformed episodes are an error")
     q.add_argument("--cache", default=None, help="feature cache folder (default: $SPOM_CACHE or ~/.cache/spom/features)")
+
+
+def runtime_args(q) -> None:
+    """--threads; main() gives torch that many threads (spom.threads) before the subcommand runs."""
+    q.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="CPU threads for torch (default: the cores free now: CPU affinity and "
+                        "cgroup quota, less the cores other processes keep busy)")
 
 
 def read_data(a):
