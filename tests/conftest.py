@@ -7,6 +7,7 @@ epochs give a model whose predictions are not arbitrary.
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -20,6 +21,8 @@ def pytest_configure(config):
     # The test models are tiny: on a shared 2-core machine, syncing two torch threads costs far
     # more than it saves (5x under load), so the suite runs torch on one.
     torch.set_num_threads(1)
+    # ... and so do the CLI calls in it and the spom processes it starts (spom.threads).
+    os.environ["SPOM_THREADS"] = "1"
 
 
 @pytest.fixture(autouse=True)

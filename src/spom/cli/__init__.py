@@ -7,6 +7,7 @@ import argparse
 import sys
 
 from spom.errors import SpomError
+from spom.version import __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,6 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 "(Contrastive λ-Repformer).")
     p.add_argument("--quiet", action="store_true", help="print warnings and results only")
     p.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING or ERROR")
+    p.add_argument("--version", action="version", version=f"spom {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     for command in (data, train, evaluate, predict, narrate, demo, push):
         command.register(sub)
@@ -28,6 +30,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         runlog.configure(args.log_level or ("WARNING" if args.quiet else "INFO"))
+        if hasattr(args, "threads"):  # subcommands that register runtime_args (cli/common.py)
+            from spom.threads import set_threads
+
+            set_threads(args.threads)
         args.func(args)
     except SpomError as e:
         print(f"spom: error: {e}", file=sys.stderr)

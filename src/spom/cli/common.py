@@ -1,4 +1,4 @@
-"""Arguments and steps several subcommands share: a dataset to read, a feature cache."""
+"""Arguments and steps several subcommands share: a dataset to read, a feature cache, threads."""
 
 from __future__ import annotations
 
@@ -11,6 +11,18 @@ def dataset_args(q) -> None:
     q.add_argument("--data", required=True, help="dataset folder (SP-RT-1 or SP-HSR layout)")
     q.add_argument("--strict", action="store_true", help="malformed episodes are an error")
     q.add_argument("--cache", default=None, help="feature cache folder (default: $SPOM_CACHE or ~/.cache/spom/features)")
+
+
+def runtime_args(q, precision: bool = True) -> None:
+    """Where and how the models of a command run: --device, --precision (spom.device) and
+    --threads (main() gives torch that many threads, spom.threads, before the command runs)."""
+    q.add_argument("--device", default="auto", help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps")
+    if precision:
+        q.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
+                       help="autocast of backbones and decoder (fp16 training uses loss scaling)")
+    q.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="CPU threads for torch (default: the cores free now: CPU affinity and "
+                        "cgroup quota, less the cores other processes keep busy)")
 
 
 def read_data(a):
@@ -37,9 +49,3 @@ def at_least(name: str, value: int, low: int) -> None:
     if value < low:
         raise SpomError(f"{name}: must be at least {low} (got {value})")
 
-
-def device_args(q) -> None:
-    """Where and at which precision the models of a command run (spom.device)."""
-    q.add_argument("--device", default="auto", help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps")
-    q.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
-                   help="autocast of backbones and decoder (fp16 training uses loss scaling)")

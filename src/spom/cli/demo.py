@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from spom.cli.common import device_args
+from spom.cli.common import runtime_args
 
 
 def register(sub) -> None:
@@ -11,7 +11,7 @@ def register(sub) -> None:
     de.add_argument("--episodes", type=int, default=None)
     de.add_argument("--seeds", type=int, nargs="+", default=None)
     de.add_argument("--epochs", type=int, default=None)
-    device_args(de)
+    runtime_args(de)
     de.set_defaults(func=run)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from spom.cli.common import cache_dir, dataset_args, device_args, read_data
+from spom.cli.common import cache_dir, dataset_args, runtime_args, read_data
 from spom.errors import SpomError
 
 
@@ -15,7 +15,7 @@ def register(sub) -> None:
     ev.add_argument("--split", default="test")
     ev.add_argument("--report", required=True, help="JSON report path (PNGs are written next to it)")
     ev.add_argument("--no-labels", action="store_true", help="only predict; write p_success per episode")
-    device_args(ev)
+    runtime_args(ev)
     ev.set_defaults(func=run)
 
 

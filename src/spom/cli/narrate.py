@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from spom.cli.common import at_least, cache_dir, dataset_args, read_data
+from spom.cli.common import at_least, cache_dir, dataset_args, read_data, runtime_args
 
 
 def register(sub) -> None:
@@ -18,7 +18,7 @@ def register(sub) -> None:
     na.add_argument("--split", nargs="+", default=None, help="splits to narrate (default: all)")
     na.add_argument("--workers", type=int, default=4, help="parallel API calls (a local model uses one)")
     na.add_argument("--retry-failed", action="store_true", help="ask again for images whose narration failed before")
-    na.add_argument("--device", default="auto", help="where a local (hf:) narrator runs: auto, cpu, cuda, cuda:N, mps")
+    runtime_args(na, precision=False)  # --device: where a local (hf:) narrator runs
     na.set_defaults(func=run)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from spom.cli.common import device_args
+from spom.cli.common import runtime_args
 from spom.errors import SpomError
 
 
@@ -17,7 +17,7 @@ def register(sub) -> None:
     pr.add_argument("--narrative-before", default=None)
     pr.add_argument("--narrative-after", default=None)
     pr.add_argument("--json", action="store_true")
-    device_args(pr)
+    runtime_args(pr)
     pr.set_defaults(func=run)
 
 

@@ -10,7 +10,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from spom.cli.common import cache_dir, dataset_args, device_args, read_data, split_csv
+from spom.cli.common import cache_dir, dataset_args, runtime_args, read_data, split_csv
 from spom.errors import SpomError
 
 # flag → the config field it sets (the same as --set field=value)
@@ -22,7 +22,7 @@ def register(sub) -> None:
     dataset_args(tr)
     tr.add_argument("--out", required=True)
     preset_args(tr)
-    device_args(tr)
+    runtime_args(tr)
     tr.add_argument("--log-to", nargs="+", default=[], choices=["tensorboard"],
                     help="also write every epoch's metrics there (RUN/metrics.jsonl is always written)")
     tr.add_argument("--seeds", type=int, nargs="+", default=[0])
