@@ -66,10 +66,18 @@ def _number(v) -> bool:
 
 
 def on_device(inputs: tuple, device: torch.device) -> tuple:
-    """A batch (table.batch) moved to the model's device; the table itself stays on the CPU."""
+    """A batch (table.batch) moved to the model's device; the table itself stays on the CPU.
+    To a GPU through pinned memory, so the copy runs asynchronously."""
+    if device.type == "cpu":
+        return inputs
+    pin = device.type == "cuda"
+
+    def move(t):
+        return (t.pin_memory() if pin else t).to(device, non_blocking=pin)
+
     before, after, texts, mask = inputs
-    move = lambda d: {k: v.to(device, non_blocking=True) for k, v in d.items()}  # noqa: E731
-    return move(before), move(after), move(texts), mask.to(device, non_blocking=True)
+    return ({k: move(v) for k, v in before.items()}, {k: move(v) for k, v in after.items()},
+            {k: move(v) for k, v in texts.items()}, move(mask))
 
 
 @torch.no_grad()

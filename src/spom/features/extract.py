@@ -1,8 +1,9 @@
 """Batched feature extraction through the cache: only misses reach the backbone.
 
 The backbone runs on its device (Backbone.to) at the chosen precision; while it encodes one
-batch, a background thread decodes the next batch's images, so file reading and JPEG decoding
-overlap the compute. Features come back to the CPU and are stored as float16.
+batch, a background thread reads and decodes the next batch's images (and preprocesses them,
+for backbones whose preprocessing is separate), so that work overlaps the compute. Features
+come back to the CPU and are stored as float16.
 """
 
 from __future__ import annotations
@@ -69,14 +70,23 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
     pending = list(todo.items())
     chunks = [pending[i:i + batch_size] for i in range(0, len(pending), batch_size)]
 
+    separate = getattr(backbone, "trainable", False)  # preprocess + forward_batch (TrainableImageBackbone)
+
     def load(chunk):
-        return [it if text else load_rgb(it) for _, it in chunk]
+        batch = [it if text else load_rgb(it) for _, it in chunk]
+        return backbone.preprocess(batch) if separate else batch
+
+    def run(batch):
+        if separate:
+            with torch.no_grad():
+                return backbone.forward_batch(batch.to(backbone.device))
+        return backbone.encode(batch)
 
     bar = tqdm(total=len(pending), desc=desc or f"features {backbone.id.split('@')[0]}",
                unit="item", disable=None if progress and pending else True, leave=False)
     for chunk, batch in _prefetched(chunks, load):
         with autocast(backbone.device, precision):
-            out = {name: t.cpu() for name, t in backbone.encode(batch).items()}
+            out = {name: t.cpu() for name, t in run(batch).items()}
         for j, (key, _) in enumerate(chunk):
             arrays = {name: _to_store(t[j]) for name, t in out.items()}
             if cache is not None:
