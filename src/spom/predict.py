@@ -75,6 +75,16 @@ class Predictor:
         narratives = [(narrative_before, narrative_after)] if self.preset.representation.nr else None
         return float(self.predict_many([instruction], [before], [after], narratives)[0])
 
+    def stream(self, instruction: str, before, confirm: int | None = None, threshold: float | None = None,
+               narrative_before: str | None = None):
+        """A FrameStream (spom.stream): `p = stream.push(frame)` gives P(success) of each new frame
+        as the after image, the before image and the instruction encoded once; `stream.alarm`
+        fires at the confirm-th consecutive frame at or above threshold (defaults: the
+        checkpoint's `stream_confirm` or 2; this predictor's threshold)."""
+        from spom.stream import FrameStream
+
+        return FrameStream(self, instruction, before, confirm, threshold, narrative_before)
+
     def predict_episodes(self, episodes, cache: FeatureCache | None = None, progress: bool = True) -> np.ndarray:
         with torch.inference_mode():
             return self._probs(episode_features(self.pool, episodes, cache, progress))
