@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from spom.cli.common import cache_dir, dataset_args, runtime_args, read_data
+from spom.cli.common import at_least, cache_dir, dataset_args, runtime_args, read_data
 from spom.errors import SpomError
 
 
@@ -15,6 +15,12 @@ def register(sub) -> None:
     ev.add_argument("--split", default="test")
     ev.add_argument("--report", required=True, help="JSON report path (PNGs are written next to it)")
     ev.add_argument("--no-labels", action="store_true", help="only predict; write p_success per episode")
+    ev.add_argument("--video", action="store_true",
+                    help="also run a stream over each episode's frames/ (alarm vs label, delay after "
+                         "success_frame, false alarms): the report's `video` key")
+    ev.add_argument("--confirm", type=int, default=None,
+                    help="with --video: consecutive frames for the alarm (default: the checkpoint's "
+                         "stream_confirm, else 2)")
     runtime_args(ev)
     ev.set_defaults(func=run)
 
@@ -24,6 +30,10 @@ def run(a) -> None:
     from spom.features.cache import FeatureCache
     from spom.predict import Predictor
 
+    if a.video and a.no_labels:
+        raise SpomError("--video needs labels (it scores the alarm against them): drop --no-labels")
+    if a.confirm is not None:
+        at_least("--confirm", a.confirm, 1)
     pred = Predictor.load(a.checkpoint, a.device, a.precision)
     ds = read_data(a)
     episodes = ds.split(a.split)
@@ -41,8 +51,19 @@ def run(a) -> None:
         print(f"wrote predictions for {len(episodes)} episodes to {a.report}")
         return
     report = episode_report(episodes, probs, pred.threshold, extra)
+    if a.video:
+        from spom.video import video_report
+
+        report["video"] = video_report(pred, episodes, a.confirm, progress=True)
+        if not report["video"]["n"]:
+            raise SpomError(f"{a.data}: --video: no episode of split '{a.split}' has frames/")
     files = save_report(report, a.report, episodes, probs)
     print(f"accuracy {report['accuracy']:.4f} (95% CI {report['accuracy_ci95'][0]:.4f}-"
           f"{report['accuracy_ci95'][1]:.4f}), auroc {report['auroc']}, ece {report['ece']:.4f}, n {report['n']}")
+    if a.video:
+        v = report["video"]
+        print(f"video: episode accuracy {v['episode_accuracy']:.4f}, median delay {v['delay_frames_median']} "
+              f"frames, false alarms {v['false_alarm_rate']:.4f}, n {v['n']} (confirm {v['confirm']}; "
+              f"{v['skipped_no_frames']} episodes without frames skipped)")
     print(f"representations used: {json.dumps(pred.representations)}; device: {pred.device}")
     print("wrote " + ", ".join(str(f) for f in files))
