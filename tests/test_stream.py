@@ -273,3 +273,25 @@ def test_eval_video_report(trained_run, tmp_path, capsys):
     code, _, err = run(capsys, "eval", "--checkpoint", trained_run, "--data", root, "--report",
                        tmp_path / "x.json", "--video", "--no-labels", "--device", "cpu")
     assert code == 2 and "--video" in err and not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("change", [{"attention": "self"}, {"variant": "after_only"},
+                                    {"explicit_difference": False}])
+def test_stream_equals_predict_for_other_decoders(predictor, frames, change):
+    """Decoders without the cached-memory path (self-attention, other variants) and without the
+    explicit difference: random weights on the checkpoint's layout, push == predict."""
+    import dataclasses
+
+    import torch
+
+    from spom.model.repformer import LambdaRepformer
+    from spom.predict import Predictor
+
+    torch.manual_seed(0)
+    model = LambdaRepformer(dataclasses.replace(predictor.model.cfg, **change), predictor.model.layout).eval()
+    model.config = predictor.config
+    other = Predictor(model)
+    instruction, before, fs = frames
+    stream = other.stream(instruction, before)
+    for f in fs[:3]:
+        assert abs(stream.push(f) - other.predict(instruction, before, f)) < 1e-5
