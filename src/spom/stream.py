@@ -87,11 +87,9 @@ class FrameStream:
         self.fast = not model.layout.fine_tuned and not rep.nr
         if not isinstance(instruction, str) or not instruction.strip():
             raise SpomError("instruction: empty or whitespace-only instruction")
+        self.before = load_rgb(before, "before image")  # a bad image fails here, not at a push
         if self.fast:
-            self.before = load_rgb(before, "before image")
             self._prepare()
-        else:  # full pair predict per frame; check the before image now, not at the first push
-            self.before = load_rgb(before, "before image")
 
     # -- the parts computed once ------------------------------------------------------------
     def _prepare(self) -> None:
