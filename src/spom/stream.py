@@ -1,17 +1,17 @@
 """P(success) over a live stream of frames: `spom.load(ckpt).stream(instruction, before)`.
 
 The before image and the instruction do not change while a robot acts, so a `FrameStream`
-encodes them once: the before image's slots and the instruction's language tokens, and, for
-the cross-attention decoder, the two encoder passes that read only them (stage 1's encoder over
-λ(before), stage 2's over the instruction), kept as memories. Each `push(frame)` then encodes
-the pushed frame alone and runs the two decoder passes and the head: the same operations, in
-the same order, as `Predictor.predict(instruction, before, frame)`, so the same probability.
+encodes them once: the before image's slots, the instruction's language tokens and the model's
+`context` of them (for the cross-attention decoder, the encoder memories of λ(before) and of the
+instruction). Each `push(frame)` then encodes the pushed frame alone and runs the model's
+`decide`: the same operations as `Predictor.predict(instruction, before, frame)`, so the same
+probability.
 
 Models whose pushed frame needs more than its own features fall back to a full pair predict per
 frame (same probabilities, no saving): fine-tuned backbones (layout.fine_tuned: before and after
 pixels go through the backbone together) and NR sources (each frame's narrative). The
-self-attention decoder and the non-contrastive variants reuse the before / language features
-but run the whole decoder per frame.
+self-attention decoder reuses the before / language features but runs its whole stages per
+frame (it has no memory to keep).
 
 A success alarm fires at the `confirm`-th consecutive frame at or above the threshold
 (hysteresis: one noisy frame does not stop a robot), and stays up.
@@ -100,16 +100,8 @@ class FrameStream:
             table = build_features(pred.pool, [self.instruction], [self.before], [self.before], progress=False)
             model.eval()
             before, _, texts, mask = on_device(table.batch(torch.arange(1)), model.device)
-            self._texts, self._mask = texts, mask
-            cfg = model.cfg
             with autocast(model.device, pred.precision):
-                self._lang, self._pad = model.text(texts), ~mask
-                self._cross = cfg.variant == "contrastive" and cfg.attention == "cross"
-                if self._cross:
-                    self._hb = model.image(before)
-                    self._mem_b = model.contrast.encoder(self._hb)
-                    self._mem_lang = model.align.encoder(self._lang, src_key_padding_mask=self._pad)
-            self._before = before
+                self._context = model.context(before, texts, mask, language_memory=True)
         self._sources = {}  # image backbone → its sources' outputs
         for src in pred.pool.rep.image_sources():
             name, output = split_source(src)
@@ -136,16 +128,9 @@ class FrameStream:
 
     def _logits(self, after: dict) -> torch.Tensor:
         model = self.predictor.model
-        after = on_device((after, {}, {}, torch.zeros(0)), model.device)[0]
+        after = {k: v.to(model.device) for k, v in after.items()}
         with autocast(model.device, self.predictor.precision):
-            if not self._cross:
-                return model(self._before, after, self._texts, self._mask)
-            ha = model.image(after)
-            if model.difference is not None:
-                ha = ha + model.difference(ha - self._hb)
-            h = model.contrast.decoder(ha, self._mem_b)
-            h = model.align.decoder(h, self._mem_lang, memory_key_padding_mask=self._pad)
-            return model.head(model.pool(h, None))
+            return model.decide(self._context, after)
 
     # -- per frame -------------------------------------------------------------------------
     def push(self, frame, narrative: str | None = None) -> float:

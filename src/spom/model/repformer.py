@@ -151,11 +151,14 @@ def _stage(cfg: DecoderConfig) -> nn.Module:
     return _transformer(cfg) if cfg.attention == "cross" else SelfAttentionStage(cfg)
 
 
-def _attend(stage: nn.Module, src, tgt, src_pad=None, tgt_pad=None) -> torch.Tensor:
+def _attend(stage: nn.Module, src, tgt, src_pad=None, tgt_pad=None, memory=None) -> torch.Tensor:
+    """One stage: tgt attends to src. A cross stage's encoder memory of src may be given (it
+    does not depend on tgt, so a stream computes it once)."""
     if isinstance(stage, SelfAttentionStage):
         return stage(src, tgt, src_pad, tgt_pad)
-    return stage(src=src, tgt=tgt, src_key_padding_mask=src_pad, tgt_key_padding_mask=tgt_pad,
-                 memory_key_padding_mask=src_pad)
+    if memory is None:
+        memory = stage.encoder(src, src_key_padding_mask=src_pad)
+    return stage.decoder(tgt, memory, tgt_key_padding_mask=tgt_pad, memory_key_padding_mask=src_pad)
 
 
 class LambdaRepformer(PretrainedModel):
@@ -225,16 +228,34 @@ class LambdaRepformer(PretrainedModel):
         fine-tuned backbones); texts: language source → B×L×D; text_mask: B×L, True = real token."""
         if self.backbones:
             before, after = self._tuned_slots(before, after)
-        lang, pad = self.text(texts), ~text_mask
+        return self.decide(self.context(before, texts, text_mask), after)
+
+    def context(self, before: dict, texts: dict, text_mask: torch.Tensor, language_memory: bool = False) -> dict:
+        """What does not depend on the after image: the projected instruction and λ(before), and
+        stage 1's encoder memory of λ(before); with language_memory, stage 2's memory of the
+        instruction too. A stream computes it once and decides each frame from it (stream.py).
+        (Training leaves stage 2's memory to decide, so dropout draws in the order of forward.)"""
+        ctx = {"lang": self.text(texts), "pad": ~text_mask}
         if self.cfg.variant == "contrastive":
-            hb, ha = self.image(before), self.image(after)
+            ctx["hb"] = self.image(before)
+            if not isinstance(self.contrast, SelfAttentionStage):
+                ctx["memory_before"] = self.contrast.encoder(ctx["hb"])
+        if language_memory and not isinstance(self.align, SelfAttentionStage):
+            ctx["memory_language"] = self.align.encoder(ctx["lang"], src_key_padding_mask=ctx["pad"])
+        return ctx
+
+    def decide(self, ctx: dict, after: dict) -> torch.Tensor:
+        """Logits for the after image's slots, given context(before, instruction)."""
+        lang, pad = ctx["lang"], ctx["pad"]
+        if self.cfg.variant == "contrastive":
+            hb, ha = ctx["hb"], self.image(after)
             if self.difference is not None:
                 ha = ha + self.difference(ha - hb)
-            h = _attend(self.contrast, hb, ha)
+            h = _attend(self.contrast, hb, ha, memory=ctx.get("memory_before"))
             h_pad = None
         elif self.cfg.variant == "after_only":
             h, h_pad = self.image(after), None
         else:
             h, h_pad = lang, pad
-        h = _attend(self.align, lang, h, pad, h_pad)
+        h = _attend(self.align, lang, h, pad, h_pad, memory=ctx.get("memory_language"))
         return self.head(self.pool(h, h_pad))
