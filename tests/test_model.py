@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import pytest
@@ -79,3 +80,37 @@ def test_presets_and_config_round_trip():
     d["decoder"]["wings"] = 2
     with pytest.raises(SpomError, match="wings"):
         Preset.from_dict(d)
+
+
+@pytest.mark.parametrize("explicit_difference", [False, True])
+def test_forward_is_the_stock_transformers_to_the_bit_in_training(explicit_difference):
+    """forward = decide(context(...)) must do what the two stock nn.Transformer stages do, in the
+    same order: the same loss and the same gradients bit for bit (gradient sums depend on the
+    order of operations), so a seed trains the same model as before the split."""
+    import copy
+
+    cfg = dataclasses.replace(get_preset("offline").decoder, explicit_difference=explicit_difference)
+    torch.manual_seed(0)
+    m = LambdaRepformer(cfg, TokenLayout.from_shapes(IMAGE, TEXT)).train()
+    ref = copy.deepcopy(m)
+    before, after, texts, mask = _inputs(b=8)
+
+    def stock(model):
+        lang, pad = model.text(texts), ~mask
+        hb, ha = model.image(before), model.image(after)
+        if model.difference is not None:
+            ha = ha + model.difference(ha - hb)
+        h = model.contrast(src=hb, tgt=ha)
+        h = model.align(src=lang, tgt=h, src_key_padding_mask=pad, memory_key_padding_mask=pad)
+        return model.head(model.pool(h))
+
+    y = torch.arange(8) % 2
+    torch.manual_seed(5)
+    want = torch.nn.functional.cross_entropy(stock(ref), y)
+    want.backward()
+    torch.manual_seed(5)
+    got = torch.nn.functional.cross_entropy(m(before, after, texts, mask), y)
+    got.backward()
+    assert torch.equal(got, want)
+    for (name, p), (_, q) in zip(m.named_parameters(), ref.named_parameters()):
+        assert p.grad is None and q.grad is None or torch.equal(p.grad, q.grad), name

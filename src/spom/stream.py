@@ -101,7 +101,7 @@ class FrameStream:
             model.eval()
             before, _, texts, mask = on_device(table.batch(torch.arange(1)), model.device)
             with autocast(model.device, pred.precision):
-                self._context = model.context(before, texts, mask, language_memory=True)
+                self._context = model.context(before, texts, mask, memories=True)
         self._sources = {}  # image backbone → its sources' outputs
         for src in pred.pool.rep.image_sources():
             name, output = split_source(src)

@@ -230,18 +230,20 @@ class LambdaRepformer(PretrainedModel):
             before, after = self._tuned_slots(before, after)
         return self.decide(self.context(before, texts, text_mask), after)
 
-    def context(self, before: dict, texts: dict, text_mask: torch.Tensor, language_memory: bool = False) -> dict:
-        """What does not depend on the after image: the projected instruction and λ(before), and
-        stage 1's encoder memory of λ(before); with language_memory, stage 2's memory of the
-        instruction too. A stream computes it once and decides each frame from it (stream.py).
-        (Training leaves stage 2's memory to decide, so dropout draws in the order of forward.)"""
+    def context(self, before: dict, texts: dict, text_mask: torch.Tensor, memories: bool = False) -> dict:
+        """What does not depend on the after image: the projected instruction and λ(before); with
+        memories, also each cross stage's encoder memory of them (stage 1's of λ(before), stage
+        2's of the instruction). A stream computes it once and decides each frame from it
+        (stream.py). Training leaves the memories to decide, so every operation, dropout draw and
+        gradient sum happens in the order of the published forward (same numbers to the bit)."""
         ctx = {"lang": self.text(texts), "pad": ~text_mask}
         if self.cfg.variant == "contrastive":
             ctx["hb"] = self.image(before)
-            if not isinstance(self.contrast, SelfAttentionStage):
+        if memories:
+            if "hb" in ctx and not isinstance(self.contrast, SelfAttentionStage):
                 ctx["memory_before"] = self.contrast.encoder(ctx["hb"])
-        if language_memory and not isinstance(self.align, SelfAttentionStage):
-            ctx["memory_language"] = self.align.encoder(ctx["lang"], src_key_padding_mask=ctx["pad"])
+            if not isinstance(self.align, SelfAttentionStage):
+                ctx["memory_language"] = self.align.encoder(ctx["lang"], src_key_padding_mask=ctx["pad"])
         return ctx
 
     def decide(self, ctx: dict, after: dict) -> torch.Tensor:
