@@ -25,10 +25,7 @@ import torch
 from spom.data.images import load_rgb
 from spom.device import autocast
 from spom.errors import SpomError
-from spom.features.extract import _to_store
-from spom.representation.assemble import build_features
-from spom.representation.config import split_source
-from spom.representation.layout import slot_tensor
+from spom.representation.assemble import build_features, image_slots
 from spom.train import on_device, probs_from_logits
 
 DEFAULT_CONFIRM = 2
@@ -102,29 +99,11 @@ class FrameStream:
             before, _, texts, mask = on_device(table.batch(torch.arange(1)), model.device)
             with autocast(model.device, pred.precision):
                 self._context = model.context(before, texts, mask, memories=True)
-        self._sources = {}  # image backbone → its sources' outputs
-        for src in pred.pool.rep.image_sources():
-            name, output = split_source(src)
-            self._sources.setdefault(name, []).append((src, output))
 
     def _frame_slots(self, frame) -> dict[str, torch.Tensor]:
-        """The pushed frame's slots, as encode_cached + _image_slots give them (float16-stored)."""
-        pred = self.predictor
+        """The pushed frame's slots, through the very path predict's features take."""
         image = load_rgb(frame, f"frame {len(self.probs)}")
-        slots = {}
-        for name, sources in self._sources.items():
-            backbone = pred.pool.get(name)
-            if getattr(backbone, "trainable", False):  # as encode_cached runs such backbones
-                pixels = backbone.preprocess([image]).to(backbone.device)
-                with autocast(backbone.device, pred.precision):
-                    out = {k: t.cpu() for k, t in backbone.forward_batch(pixels).items()}
-            else:
-                with autocast(backbone.device, pred.precision):
-                    out = {k: t.cpu() for k, t in backbone.encode([image]).items()}
-            for src, output in sources:
-                stored = torch.from_numpy(_to_store(out[output][0])[None].astype(np.float32))
-                slots[src] = slot_tensor({output: stored}, output, pred.pool.rep.grid_pool)
-        return slots
+        return image_slots(self.predictor.pool, [image], None, False, "frame")
 
     def _logits(self, after: dict) -> torch.Tensor:
         model = self.predictor.model

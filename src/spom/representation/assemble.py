@@ -60,7 +60,8 @@ def _pixels(backbone, images: list, progress, desc) -> torch.Tensor:
                       for i in tqdm(chunks, desc=desc, unit="batch", disable=None if progress else True, leave=False)])
 
 
-def _image_slots(pool: BackbonePool, images: list, cache, progress, desc) -> dict[str, torch.Tensor]:
+def image_slots(pool: BackbonePool, images: list, cache, progress, desc) -> dict[str, torch.Tensor]:
+    """The SR / AR slots of images (N×T×D per slot key; a fine-tuned backbone's pixels instead)."""
     rep = pool.rep
     out = {}
     for name in rep.image_backbones():
@@ -165,8 +166,8 @@ def build_features(pool: BackbonePool, instructions: list[str], befores: list, a
     for i, text in enumerate(instructions):
         if not isinstance(text, str) or not text.strip():
             raise SpomError(f"instruction {i}: empty or whitespace-only instruction")
-    before = _image_slots(pool, befores, cache, progress, "before")
-    after = _image_slots(pool, afters, cache, progress, "after")
+    before = image_slots(pool, befores, cache, progress, "before")
+    after = image_slots(pool, afters, cache, progress, "after")
     missing = 0
     if rep.nr:
         tb, ta = _narratives(pool, instructions, befores, afters, narratives, cache, progress, missing_ok)
