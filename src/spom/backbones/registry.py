@@ -46,11 +46,19 @@ class Backbone(ABC):
         """A batch of RGB uint8 arrays (image backbones) or strings (text backbones) → outputs,
         computed without gradients."""
 
+    # encode in two halves, so that feature extraction can prepare the next batch (on the CPU,
+    # in another thread) while this one runs: encode(batch) == run(prepare(batch)).
+    def prepare(self, batch: list):
+        return batch
+
+    def run(self, prepared) -> dict[str, torch.Tensor]:
+        return self.encode(prepared)
+
 
 class TrainableImageBackbone(Backbone):
-    """An image backbone that can also be fine-tuned end to end (inside the model, model/repformer.py): `net` holds the
-    weights, `preprocess` is fixed (so computed once) and `forward_batch` is differentiable;
-    encode is the two without gradients."""
+    """An image backbone that can also be fine-tuned end to end (inside the model,
+    model/repformer.py): `net` holds the weights, `preprocess` is fixed (so computed once) and
+    `forward_batch` is differentiable; encode is the two without gradients."""
 
     kind = "image"
     trainable = True
@@ -64,9 +72,15 @@ class TrainableImageBackbone(Backbone):
     def forward_batch(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
         """Differentiable outputs of a preprocessed batch."""
 
+    def prepare(self, batch: list) -> torch.Tensor:
+        return self.preprocess(batch)
+
     @torch.no_grad()
+    def run(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.forward_batch(pixels.to(self.device))
+
     def encode(self, batch: list) -> dict[str, torch.Tensor]:
-        return self.forward_batch(self.preprocess(batch).to(self.device))
+        return self.run(self.prepare(batch))
 
 
 _REGISTRY: dict[str, Callable[[], Backbone]] = {}

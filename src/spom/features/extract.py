@@ -1,8 +1,8 @@
 """Batched feature extraction through the cache: only misses reach the backbone.
 
 The backbone runs on its device (Backbone.to) at the chosen precision; while it encodes one
-batch, a background thread reads and decodes the next batch's images (and preprocesses them,
-for backbones whose preprocessing is separate), so that work overlaps the compute. Features
+batch, a background thread reads and decodes the next batch's images and runs the backbone's
+`prepare` (its preprocessing, where that is separate), so that work overlaps the compute. Features
 come back to the CPU and are stored as float16.
 """
 
@@ -70,23 +70,14 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
     pending = list(todo.items())
     chunks = [pending[i:i + batch_size] for i in range(0, len(pending), batch_size)]
 
-    separate = getattr(backbone, "trainable", False)  # preprocess + forward_batch (TrainableImageBackbone)
-
-    def load(chunk):
-        batch = [it if text else load_rgb(it) for _, it in chunk]
-        return backbone.preprocess(batch) if separate else batch
-
-    def run(batch):
-        if separate:
-            with torch.no_grad():
-                return backbone.forward_batch(batch.to(backbone.device))
-        return backbone.encode(batch)
+    def load(chunk):  # in the prefetch thread
+        return backbone.prepare([it if text else load_rgb(it) for _, it in chunk])
 
     bar = tqdm(total=len(pending), desc=desc or f"features {backbone.id.split('@')[0]}",
                unit="item", disable=None if progress and pending else True, leave=False)
     for chunk, batch in _prefetched(chunks, load):
         with autocast(backbone.device, precision):
-            out = {name: t.cpu() for name, t in run(batch).items()}
+            out = {name: t.cpu() for name, t in backbone.run(batch).items()}
         for j, (key, _) in enumerate(chunk):
             arrays = {name: _to_store(t[j]) for name, t in out.items()}
             if cache is not None:
