@@ -59,14 +59,12 @@ def chosen_preset(a):
         if not names:
             raise SpomError("--unfreeze: this representation has no image backbone")
         preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, unfreeze=list(names)))
-    aliased = [f"{field}={getattr(a, flag)}" for flag, field in ALIASES.items() if getattr(a, flag) is not None]
-    try:
-        return apply_settings(preset, aliased + a.settings)
-    except SpomError as e:  # name the flag the user typed
-        for flag, field in ALIASES.items():
-            if getattr(a, flag) is not None and f"'{field}'" in str(e):
-                raise SpomError(str(e).replace("--set: ", f"--{flag.replace('_', '-')}: ")) from None
-        raise
+    for flag, field in ALIASES.items():  # typed by argparse already: no TOML to read
+        value = getattr(a, flag)
+        if value is not None:
+            section, _, name = field.partition(".")
+            preset = preset.with_values(section, {name: value}, f"--{flag.replace('_', '-')}")
+    return apply_settings(preset, a.settings)
 
 
 def run(a) -> None:
