@@ -291,10 +291,15 @@ def _bootstrap_ci(correct: np.ndarray, n_boot: int, seed: int) -> list[float]:
     return [float(lo), float(hi)]
 
 
-def _save_png(fig, path: Path) -> None:
+def png_bytes(fig) -> bytes:
+    """A figure rendered as PNG, in memory: drawn before any file is written."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
+
+
+def _save_png(fig, path: Path) -> None:
+    atomic_write_bytes(path, png_bytes(fig))
 
 
 # Figures are built with matplotlib.figure.Figure on the Agg canvas rather than pyplot: no global

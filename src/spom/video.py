@@ -8,7 +8,6 @@ its P(success) is the "nothing happened yet" baseline); frame indices count the 
 from __future__ import annotations
 
 import importlib
-import io
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +15,7 @@ import numpy as np
 from spom.atomic import atomic_write_bytes, atomic_write_json
 from spom.data.images import is_image_file
 from spom.errors import SpomError
+from spom.metrics import png_bytes
 from spom.stream import first_alarm
 
 CONFIRMS = (1, 2, 3)  # accuracy_by_confirm
@@ -94,11 +94,9 @@ def save_video_result(result: dict, path) -> list[Path]:
     """The JSON, and <stem>.png beside it (P over time, threshold, alarm); both atomic."""
     path = Path(path)
     png = path.with_suffix(".png") if path.suffix.lower() != ".png" else path.with_name(path.stem + "_plot.png")
-    figure = _plot(result)  # drawn before anything is written
-    buf = io.BytesIO()
-    figure.savefig(buf, format="png", dpi=100)
+    image = png_bytes(_plot(result))  # drawn before anything is written
     atomic_write_json(path, result)
-    atomic_write_bytes(png, buf.getvalue())
+    atomic_write_bytes(png, image)
     return [path, png]
 
 
