@@ -5,8 +5,8 @@ One image's λ-representation is the concatenation, in this order, of
     [SR sources…, AR sources…, NR sources…]       each source: tokens × dim, own Linear to d_model
 
 and the instruction's is [language sources…]. A `Slot` names one source's slot ("sr", "ar",
-"nr" or "language"), its key in the feature dicts, its shape and (through the layout) its
-position. The layout is built once from the features (assemble.py), used by training,
+"nr" or "language"), its key in the feature dicts and its shape; its position is its place in
+the layout's list (the decoder concatenates the slots in that order). The layout is built once from the features (assemble.py), used by training,
 prediction and fine-tuning alike, and stored in every checkpoint, so a checkpoint alone says
 what the model reads.
 
@@ -76,14 +76,6 @@ class TokenLayout:
 
     def text_shapes(self) -> dict[str, tuple[int, int]]:
         return {s.key: (s.tokens, s.dim) for s in self.text}
-
-    def positions(self) -> dict[str, tuple[int, int]]:
-        """key → (first token, end) in one image's sequence."""
-        out, at = {}, 0
-        for s in self.image:
-            out[s.key] = (at, at + s.tokens)
-            at += s.tokens
-        return out
 
     def tuned_slots(self, backbone: str) -> list[Slot]:
         return [s for s in self.image if s.slot != "nr" and s.backbone == backbone]
