@@ -168,11 +168,8 @@ def _checked(values: dict, current, section: str) -> dict:
         field_name = f"{section}.{key}"
         if key not in known:
             raise SpomError(f"unknown field {field_name!r} (known: {', '.join(sorted(known))})")
-        want = getattr(current, key)
-        if key in (*SLOTS, "language") and section == "representation":
-            ok = isinstance(v, list) and all(is_source(x) for x in v)
-            what = 'a list of "<backbone>:<output>" strings'
-        elif isinstance(want, list):
+        want = getattr(current, key)  # (what a value means is the dataclass's own check)
+        if isinstance(want, list):
             ok, what = isinstance(v, list) and all(isinstance(x, str) for x in v), "a list of strings"
         elif isinstance(want, bool):
             ok, what = isinstance(v, bool), "true or false"
