@@ -46,7 +46,9 @@ def make_images(rng, success: bool, size: int = 48):
 
 
 def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), seed: int = 0,
-                    narratives: bool = False):
+                    narratives: bool = False, frames: bool = False):
+    """frames: validation and test episodes get 4 frames (a success turns at frame 2) and
+    success_frame, as SP-MW builds them."""
     rng = np.random.default_rng(seed)
     n = 0
     with DatasetWriter(root) as w:
@@ -61,14 +63,33 @@ def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), see
                     extra["narrative_before"] = "in the image, the drawer is closed."
                     extra["narrative_after"] = ("in the image, the top is bright white." if success
                                                 else "in the image, nothing has changed.")
-                w.write(f"episode{n}", split, TASKS[task][(i // 2) % 2], before, after, success, extra)
+                video = frames and split in ("valid", "test")
+                if video:
+                    extra["success_frame"] = 2 if success else None
+                fs = ([before, before, after, after] if success else [before] * 4) if video else ()
+                w.write(f"episode{n}", split, TASKS[task][(i // 2) % 2], before, after, success, extra, frames=fs)
                 n += 1
     return root
 
 
 @pytest.fixture(scope="session")
 def synthetic_dataset(tmp_path_factory):
-    return write_synthetic(tmp_path_factory.mktemp("synthetic") / "data")
+    return write_synthetic(tmp_path_factory.mktemp("synthetic") / "data", frames=True)
+
+
+@pytest.fixture(scope="session")
+def test_episode(synthetic_dataset):
+    """A successful test episode of the synthetic dataset."""
+    return read_dataset(synthetic_dataset).split("test")[1]
+
+
+def run(capsys, *argv):
+    """The CLI in-process: (exit code, stdout, stderr)."""
+    from spom.cli import main
+
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
 
 
 def tiny_preset(epochs: int = 3):

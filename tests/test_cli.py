@@ -7,22 +7,11 @@ import sys
 import pytest
 from PIL import Image
 
-from spom.cli import main
 from spom.data.layout import read_dataset
+from conftest import run
 
 REPORT_KEYS = {"accuracy", "balanced_accuracy", "precision", "recall", "f1", "auroc", "ece", "brier",
                "confusion", "n", "per_task", "per_failure_mode"}
-
-
-@pytest.fixture(scope="module")
-def test_episode(synthetic_dataset):
-    return read_dataset(synthetic_dataset).split("test")[1]
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_predict_json_as_a_subprocess(trained_run, test_episode):
@@ -31,7 +20,9 @@ def test_predict_json_as_a_subprocess(trained_run, test_episode):
                         "--after", str(test_episode.after), "--json"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert set(out) == {"p_success", "success", "threshold", "representations", "device"}
+    assert set(out) == {"p_success", "success", "decision", "threshold", "operating_point", "representations",
+                        "device"}
+    assert out["operating_point"] == "default" and out["threshold"] == 0.5
     from spom.device import resolve_device
 
     assert out["device"].startswith(str(resolve_device("auto").type)) and out["device"].endswith("fp32)")

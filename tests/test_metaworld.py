@@ -65,10 +65,10 @@ def test_labels_come_with_failure_modes(built):
             assert ep.extra["instruction_task"] != ep.task
 
 
-def test_only_test_split_has_frames(built):
+def test_valid_and_test_splits_have_frames(built):
     ds = read_dataset(built)
     for ep in ds.all_episodes():
-        if ep.split == "test":
+        if ep.split in ("valid", "test"):
             assert len(ep.frames) == 4
             sf = ep.extra["success_frame"]
             if ep.label:
@@ -77,7 +77,8 @@ def test_only_test_split_has_frames(built):
                 assert sf is None
         else:
             assert ep.frames == [] and "success_frame" not in ep.extra
-    assert {ep.split for ep in ds.all_episodes()} >= {"train", "test"}
+    assert {ep.split for ep in ds.all_episodes()} >= {"train", "valid", "test"}
+    assert any(ep.frames and not ep.label for ep in ds.all_episodes())  # failures carry frames too
 
 
 def test_card_written_with_build_options(built):

@@ -10,16 +10,10 @@ import sys
 
 import pytest
 
-from spom.cli import main
 from spom.data.layout import read_dataset
 from spom.errors import SpomError
 from spom.presets import Preset, ablate, get_preset, preset_names
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
+from conftest import run
 
 
 def test_paper_preset_is_the_published_configuration():

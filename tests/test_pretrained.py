@@ -43,8 +43,9 @@ def test_save_pretrained_writes_config_weights_and_a_model_card(trained_run, tmp
     assert f"| accuracy | {config['metrics']['test']['accuracy']:.4f} |" in card
     assert config["format_version"] == 2 and config["layout"]["image"][0]["slot"] == "sr"
     model = LambdaRepformer.from_pretrained(ck)
-    again = model.save_pretrained(tmp_path / "again", config["preset"],
-                                  {k: config[k] for k in ("backbones", "dataset", "temperature", "threshold", "metrics")})
+    assert "## Operating points (chosen on validation)" in card and "| precision:0.95 |" in card
+    meta = ("backbones", "dataset", "temperature", "validation", "operating_points", "metrics")
+    again = model.save_pretrained(tmp_path / "again", config["preset"], {k: config[k] for k in meta})
     assert (again / "model.safetensors").read_bytes() == (ck / "model.safetensors").read_bytes()
     assert json.loads((again / "config.json").read_text())["layout"] == config["layout"]
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from spom.cli import main
 from spom.data.layout import read_dataset
 from spom.errors import SpomError
 from spom.stream import Hysteresis, first_alarm, stream_confirm
+from conftest import run
 
 
 @pytest.fixture(scope="module")
@@ -31,12 +31,6 @@ def frames(synthetic_dataset):
         f[:rows] = 255
         out.append(f)
     return ep.instruction, before, out
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 # -- the alarm rule ---------------------------------------------------------------------------
@@ -65,13 +59,39 @@ def test_stream_confirm_default_and_config():
 def test_stream_push_equals_predict_per_frame(predictor, frames):
     instruction, before, fs = frames
     stream = predictor.stream(instruction, before)
-    assert stream.fast and stream.confirm == 2 and stream.threshold == predictor.threshold
+    chosen = predictor.config["stream_confirm"]  # on the validation episodes' frames
+    assert predictor.config["stream_validation"]["confirm"] == chosen
+    assert stream.fast and stream.confirm == chosen and stream.threshold == predictor.threshold
     for f in fs:
         p = stream.push(f)
         assert abs(p - predictor.predict(instruction, before, f)) < 1e-5
     assert len(stream.probs) == len(fs)
-    assert stream.first_success_frame == first_alarm(stream.probs, predictor.threshold, 2)
+    assert stream.first_success_frame == first_alarm(stream.probs, predictor.threshold, chosen)
     assert stream.alarm == (stream.first_success_frame is not None)
+
+
+def test_batched_frame_probs_equal_a_stream(predictor, frames):
+    """eval --video and the choice of confirm score every frame in one batch: the probabilities a
+    stream gives frame by frame."""
+    from spom.data.episode import Episode
+    from spom.video import frame_probs
+
+    instruction, before, fs = frames
+    ep = Episode(id="e", instruction=instruction, before=before, after=fs[-1], label=True, split="test",
+                 extra={}, frames=list(fs))
+    batched = frame_probs(predictor.model, predictor.pool, predictor.temperature, ep)
+    stream = predictor.stream(instruction, before)
+    np.testing.assert_allclose(batched, [stream.push(f) for f in fs], atol=1e-5)
+
+
+def test_choose_confirm_prefers_accuracy_then_fewer_false_alarms():
+    from spom.video import choose_confirm
+
+    # A one-frame blip in the failure: confirm 1 raises a false alarm, 2 does not, 3 misses the success.
+    seqs = [[0.1, 0.9, 0.2, 0.1], [0.1, 0.2, 0.8, 0.9]]
+    chosen = choose_confirm(seqs, [False, True], [None, 2], 0.5, confirms=(1, 2, 3))
+    assert chosen["confirm"] == 2 and chosen["by_confirm"][1]["false_alarm_rate"] == 0.5
+    assert chosen["by_confirm"][3]["episode_accuracy"] == 0.5
 
 
 def test_stream_alarm_on_a_scripted_sequence(predictor, frames, monkeypatch):
@@ -114,7 +134,7 @@ def test_stream_bad_inputs(predictor, frames, tmp_path):
 # -- spom video ---------------------------------------------------------------------------------
 
 VIDEO_KEYS = {"instruction", "frames", "threshold", "confirm", "alarm_frame", "success", "device",
-              "representations"}
+              "representations", "operating_point"}
 
 
 def _check_video_report(out, n_frames, timed):
@@ -161,7 +181,8 @@ def test_video_on_an_mp4(trained_run, frames, tmp_path, capsys):
                        "--video", tmp_path / "clip.mp4", "--out", out, "--device", "cpu")
     assert code == 0, err
     r = _check_video_report(out, 12, timed=True)
-    assert r["confirm"] == 2 and r["frames"][1]["time_s"] == pytest.approx(0.25)
+    confirm = json.loads((trained_run / "checkpoint" / "config.json").read_text())["stream_confirm"]
+    assert r["confirm"] == confirm and r["frames"][1]["time_s"] == pytest.approx(0.25)
     code, _, err = run(capsys, "video", "--checkpoint", trained_run, "--instruction", instruction,
                        "--video", tmp_path / "clip.mp4", "--out", out, "--fps", 2, "--device", "cpu")
     assert code == 0, err

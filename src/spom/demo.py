@@ -15,6 +15,7 @@ from spom.atomic import atomic_write_json
 from spom.data.layout import read_dataset
 from spom.evaluate import swap_accuracy
 from spom.metrics import format_mean_std
+from spom.operating import describe_realised
 from spom.presets import get_preset
 
 DEMO_EPISODES = 1200
@@ -48,6 +49,10 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     for c in summary["comparisons"].values():
         print(f"paired, over seeds: {c['only_a_correct']} test episodes right only for {c['a']}, "
               f"{c['only_b_correct']} only for {c['b']} (exact McNemar p = {c['p_value']:.2g})")
+
+    print("operating points (chosen on validation; realised on test by the selected seed):")
+    for name, r in main["selected_test"]["operating_points"].items():
+        print("  " + describe_realised(r))
 
     pred = Predictor.load(out / "checkpoint", device, precision)
     test = ds.split("test")

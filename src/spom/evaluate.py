@@ -10,6 +10,7 @@ import numpy as np
 from spom.atomic import atomic_write_json
 from spom.data.episode import Episode
 from spom.metrics import classification_report, write_report
+from spom.operating import STANDARD, realised_table
 
 
 def episode_report(episodes: list[Episode], probs: np.ndarray, threshold: float, extra: dict | None = None) -> dict:
@@ -28,7 +29,19 @@ def save_report(report: dict, path, episodes: list[Episode], probs: np.ndarray) 
     return write_report(report, path, [e.label for e in episodes], probs)
 
 
-def save_predictions(path, episodes: list[Episode], probs: np.ndarray, threshold: float, extra: dict) -> None:
-    rows = [{"episode": e.id, "instruction": e.instruction, "p_success": float(p),
-             "success": bool(p >= threshold), "label": e.label} for e, p in zip(episodes, probs)]
-    atomic_write_json(path, {**extra, "n": len(rows), "threshold": threshold, "predictions": rows})
+def operating_points_report(predictor, episodes: list[Episode], probs: np.ndarray) -> dict:
+    """The predictor's operating point and the standard ones, each chosen on the checkpoint's
+    validation scores, with what they realise on these episodes against their targets."""
+    v = predictor.config.get("validation") or {}
+    labels = [e.label for e in episodes]
+    specs = dict.fromkeys([predictor.operating_point.name, *STANDARD])
+    table = realised_table(specs, v.get("label"), v.get("p_success"), labels, probs)
+    return {"operating_point": table[predictor.operating_point.name], "operating_points": table}
+
+
+def save_predictions(path, episodes: list[Episode], probs: np.ndarray, predictor, extra: dict) -> None:
+    point = predictor.operating_point
+    rows = [{"episode": e.id, "instruction": e.instruction, "p_success": float(p), "success": d == "success",
+             "decision": d, "label": e.label} for e, p, d in zip(episodes, probs, point.decide_many(probs))]
+    atomic_write_json(path, {**extra, "n": len(rows), "threshold": predictor.threshold,
+                             "operating_point": point.to_dict(), "predictions": rows})

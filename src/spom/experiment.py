@@ -15,6 +15,7 @@ from spom.errors import SpomError
 from spom.evaluate import episode_report, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
 from spom.metrics import mcnemar, mean_std
+from spom.operating import STANDARD, choose, realised_table
 from spom.presets import Preset
 from spom.representation.assemble import episode_features
 from spom.representation.pool import BackbonePool
@@ -77,7 +78,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             "(narrative missing: zero NR features)")
     train_tasks = [e.task for e in ds.split("train")]
     test_eps = ds.splits.get("test")
-    meta_base = {"backbones": pool.ids(), "threshold": THRESHOLD,
+    meta_base = {"backbones": pool.ids(),
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
     summary = {"preset": preset.name, "representations": preset.representation.used(preset.train.unfreeze),
                "device": describe(pool.device, precision), "seeds": list(seeds), "models": {}}
@@ -96,15 +97,21 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                                   precision=precision, on_epoch=epochs.writer(variant, seed))
                 run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
                        "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
+                valid = validation_scores(model, tables["valid"], hist["temperature"], precision)
+                stream = choose_stream_confirm(model, pool, hist["temperature"], ds.split("valid"), cache,
+                                               precision, preset)
                 if test_eps:
                     probs = probs_from_logits(predict_logits(model, tables["test"], precision=precision),
                                               hist["temperature"])
-                    run["test"] = episode_report(test_eps, probs, THRESHOLD)
+                    points = realised_table(STANDARD, valid["label"], valid["p_success"],
+                                            [e.label for e in test_eps], probs)
+                    run["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points})
                     test_probs[variant, seed] = probs
                 ckpt = model.save_pretrained(vdir / f"seed{seed}" / "checkpoint",
                                              dataclasses.replace(vpreset, train=tcfg).to_dict(),
                                              {**meta_base, "temperature": hist["temperature"],
-                                              "history": hist["history"], "metrics": dict(run)})
+                                              "validation": valid, "operating_points": operating_points(valid),
+                                              **stream, "history": hist["history"], "metrics": dict(run)})
                 run["checkpoint"] = str(ckpt)
                 runs.append(run)
             best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
@@ -126,6 +133,38 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
         summary["comparisons"] = paired_comparisons(test_probs, [e.label for e in test_eps], variants, seeds)
     atomic_write_json(out / "train_report.json", summary)
     return summary
+
+
+def validation_scores(model, table, temperature: float, precision: str) -> dict:
+    """The calibrated P(success) and label of every validation episode, as the checkpoint keeps
+    them: every operating point is chosen from these (spom.operating)."""
+    probs = probs_from_logits(predict_logits(model, table, precision=precision), temperature)
+    return {"p_success": [round(float(p), 6) for p in probs], "label": [bool(v) for v in table.labels.tolist()]}
+
+
+def operating_points(valid: dict) -> dict:
+    """The standard operating points on these validation scores (for the model card and
+    `GET /v1/model`); one that validation cannot reach keeps its reason."""
+    out = {}
+    for spec in STANDARD:
+        try:
+            out[spec] = choose(spec, valid["label"], valid["p_success"]).to_dict()
+        except SpomError as e:
+            out[spec] = {"name": spec, "unavailable": str(e)}
+    return out
+
+
+def choose_stream_confirm(model, pool, temperature: float, episodes, cache, precision: str, preset: Preset) -> dict:
+    """{"stream_confirm", "stream_validation"} from the validation episodes' frames (none when
+    they have no frames, or when each frame would need a narrative: NR)."""
+    from spom.video import choose_confirm, episode_sequences
+
+    if preset.representation.nr or not any(e.frames for e in episodes):
+        return {}
+    with_frames, seqs = episode_sequences(model, pool, temperature, episodes, cache, precision)
+    chosen = choose_confirm(seqs, [e.label for e in with_frames], [e.extra.get("success_frame") for e in with_frames],
+                            THRESHOLD)
+    return {"stream_confirm": chosen["confirm"], "stream_validation": chosen}
 
 
 def paired_comparisons(test_probs: dict, labels, variants, seeds) -> dict:

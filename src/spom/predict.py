@@ -9,6 +9,7 @@ from spom.device import describe
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
 from spom.model.repformer import LambdaRepformer
+from spom.operating import DEFAULT, OperatingPoint, choose
 from spom.presets import Preset
 from spom.representation.assemble import build_features, episode_features
 from spom.representation.pool import BackbonePool
@@ -16,24 +17,26 @@ from spom.train import predict_logits, probs_from_logits
 
 
 class Predictor:
-    def __init__(self, model: LambdaRepformer, precision: str = "fp32"):
+    def __init__(self, model: LambdaRepformer, precision: str = "fp32", operating_point: str = DEFAULT):
         self.model = model
         self.precision = precision
         self.config = model.config
         self.preset = Preset.from_dict(self.config["preset"])
-        self.threshold = float(self.config.get("threshold", 0.5))
         self.temperature = float(self.config.get("temperature", 1.0))
+        self.use(operating_point)
         # Fine-tuned backbones run inside the model (on pixels), with the checkpoint's weights.
         self.pool = BackbonePool(self.preset.representation, model.layout.fine_tuned, model.layout,
                                  model.device, precision)
 
     @classmethod
-    def load(cls, path, device="auto", precision: str = "fp32") -> "Predictor":
+    def load(cls, path, device="auto", precision: str = "fp32", operating_point: str = DEFAULT) -> "Predictor":
         """device: auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps; precision: fp32,
-        bf16 or fp16 (autocast of backbones and decoder)."""
+        bf16 or fp16 (autocast of backbones and decoder); operating_point: how P(success) becomes
+        a decision (spom.operating: default, accuracy, precision:X, recall:X, conformal:A,
+        threshold:T), chosen on the checkpoint's validation scores."""
         model = LambdaRepformer.from_pretrained(path, device)
         try:
-            pred = cls(model, precision)
+            pred = cls(model, precision, operating_point)
         except (KeyError, TypeError) as e:
             raise SpomError(f"{path}: incomplete checkpoint config (field {e})") from None
         except SpomError as e:
@@ -48,6 +51,29 @@ class Predictor:
             if have.get(name) != bid:
                 raise SpomError(f"{path}: checkpoint was trained with backbone {bid!r}; "
                                 f"this installation gives {have.get(name)!r}")
+
+    def use(self, operating_point: str) -> "Predictor":
+        """Decide at another operating point from now on (see `load`)."""
+        v = self.config.get("validation") or {}
+        self.operating_point: OperatingPoint = choose(operating_point, v.get("label"), v.get("p_success"))
+        return self
+
+    @property
+    def threshold(self) -> float:
+        """P(success) at or above which the answer is success (the operating point's)."""
+        return self.operating_point.threshold
+
+    def decision(self, p: float) -> dict:
+        """P(success) as an answer: {p_success, success, decision (success|failure|unsure),
+        threshold, operating_point}."""
+        d = self.operating_point.decide(p)
+        return {"p_success": float(p), "success": d == "success", "decision": d,
+                "threshold": self.threshold, "operating_point": self.operating_point.name}
+
+    def decide(self, instruction: str, before, after, narrative_before: str | None = None,
+               narrative_after: str | None = None) -> dict:
+        """`predict`'s P(success) with the decision at this predictor's operating point."""
+        return self.decision(self.predict(instruction, before, after, narrative_before, narrative_after))
 
     @property
     def device(self) -> str:

@@ -11,6 +11,7 @@ import importlib
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from spom.atomic import atomic_write_bytes, atomic_write_json
 from spom.data.images import is_image_file
@@ -86,6 +87,7 @@ def video_result(predictor, instruction: str, frames: list[tuple], before=None,
                         [f for _, f in frames], confirm)
     rows = [{"index": i, "time_s": t, "p_success": p} for i, ((t, _), p) in enumerate(zip(frames, stream.probs))]
     return {"instruction": instruction, "frames": rows, "threshold": stream.threshold,
+            "operating_point": predictor.operating_point.name,
             "confirm": stream.confirm, "alarm_frame": stream.first_success_frame, "success": stream.alarm,
             "device": predictor.device, "representations": predictor.representations}
 
@@ -158,18 +160,48 @@ def video_metrics(sequences: list, labels: list[bool], success_frames: list, thr
             "n_delays": len(delays), "accuracy_by_confirm": {k: accuracy(k) for k in CONFIRMS}}
 
 
-def video_report(predictor, episodes, confirm: int | None = None, progress: bool = False) -> dict:
-    """A stream over each episode's frames (before = its before image); episodes without frames
-    are skipped and counted (skipped_no_frames)."""
+def frame_probs(model, pool, temperature: float, episode, cache=None, precision: str = "fp32") -> np.ndarray:
+    """P(success) of each of an episode's frames as the after image (before = its before image),
+    in one batch through the feature cache: the probabilities a stream gives, frame by frame."""
+    from spom.representation.assemble import build_features
+    from spom.train import predict_logits, probs_from_logits
+
+    n = len(episode.frames)
+    table = build_features(pool, [episode.instruction] * n, [episode.before] * n, list(episode.frames),
+                           cache=cache, progress=False)
+    return probs_from_logits(predict_logits(model, table, precision=precision), temperature)
+
+
+def episode_sequences(model, pool, temperature: float, episodes, cache=None, precision: str = "fp32",
+                      progress: bool = False) -> tuple[list, list[np.ndarray]]:
+    """(episodes with frames, their per-frame P(success))."""
     from tqdm.auto import tqdm
 
+    with_frames = [e for e in episodes if e.frames]
+    with torch.inference_mode():
+        seqs = [frame_probs(model, pool, temperature, e, cache, precision)
+                for e in tqdm(with_frames, desc="video", unit="episode", disable=None if progress else True,
+                              leave=False)]
+    return with_frames, seqs
+
+
+def choose_confirm(sequences, labels, success_frames, threshold: float, confirms=range(1, 6)) -> dict:
+    """The stream's alarm rule chosen on (validation) videos: the confirm with the best episode
+    accuracy, then the fewest false alarms, then the smallest (the earliest alarm)."""
+    scored = {k: video_metrics(sequences, labels, success_frames, threshold, k) for k in confirms}
+    best = min(confirms, key=lambda k: (-scored[k]["episode_accuracy"], scored[k]["false_alarm_rate"], k))
+    return {"confirm": best, "n": len(sequences), "threshold": threshold,
+            "by_confirm": {k: {m: scored[k][m] for m in ("episode_accuracy", "false_alarm_rate")} for k in confirms}}
+
+
+def video_report(predictor, episodes, confirm: int | None = None, cache=None, progress: bool = False) -> dict:
+    """The stream metrics over each episode's frames (before = its before image), at the
+    predictor's threshold; episodes without frames are skipped and counted (skipped_no_frames)."""
     from spom.stream import stream_confirm
 
     confirm = stream_confirm(predictor.config) if confirm is None else confirm
-    with_frames = [e for e in episodes if e.frames]
-    sequences = []
-    for e in tqdm(with_frames, desc="video", unit="episode", disable=None if progress else True, leave=False):
-        sequences.append(run_stream(predictor, e.instruction, e.before, e.frames, confirm).probs)
+    with_frames, sequences = episode_sequences(predictor.model, predictor.pool, predictor.temperature, episodes,
+                                               cache, predictor.precision, progress)
     report = video_metrics(sequences, [e.label for e in with_frames],
                            [e.extra.get("success_frame") for e in with_frames], predictor.threshold, confirm)
     return {**report, "skipped_no_frames": len(episodes) - len(with_frames)}

@@ -25,6 +25,13 @@ def runtime_args(q, precision: bool = True) -> None:
                         "cgroup quota, less the cores other processes keep busy)")
 
 
+def operating_point_arg(q) -> None:
+    q.add_argument("--operating-point", default="default", metavar="NAME",
+                   help="how P(success) becomes a decision, chosen on the checkpoint's validation scores: "
+                        "default (P >= 0.5), accuracy, precision:X (e.g. precision:0.95), recall:X, "
+                        "conformal:A (answers 'unsure' where neither label is certain at level A) or threshold:T")
+
+
 def read_data(a):
     """The dataset of --data; skipped malformed episodes are reported on stderr."""
     from spom.data.layout import problems_summary, read_dataset

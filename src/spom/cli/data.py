@@ -16,7 +16,7 @@ def register(sub) -> None:
     mw.add_argument("--size", type=int, default=224)
     mw.add_argument("--seed", type=int, default=0)
     mw.add_argument("--workers", type=int, default=2)
-    mw.add_argument("--frames", type=int, default=16, help="video frames per test episode")
+    mw.add_argument("--frames", type=int, default=16, help="video frames per validation and test episode (their `frames/`)")
     mw.set_defaults(func=metaworld)
 
     rt = data.add_parser("rt1", help="SP-RT-1 from RT-1 (fractal20220817_data), RLDS or LeRobot")

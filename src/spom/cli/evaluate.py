@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from spom.cli.common import at_least, cache_dir, dataset_args, runtime_args, read_data
+from spom.cli.common import at_least, cache_dir, dataset_args, operating_point_arg, runtime_args, read_data
 from spom.errors import SpomError
 
 
@@ -21,20 +21,22 @@ def register(sub) -> None:
     ev.add_argument("--confirm", type=int, default=None,
                     help="with --video: consecutive frames for the alarm (default: the checkpoint's "
                          "stream_confirm, else 2)")
+    operating_point_arg(ev)
     runtime_args(ev)
     ev.set_defaults(func=run)
 
 
 def run(a) -> None:
-    from spom.evaluate import episode_report, save_predictions, save_report
+    from spom.evaluate import episode_report, operating_points_report, save_predictions, save_report
     from spom.features.cache import FeatureCache
+    from spom.operating import describe_realised
     from spom.predict import Predictor
 
     if a.video and a.no_labels:
         raise SpomError("--video needs labels (it scores the alarm against them): drop --no-labels")
     if a.confirm is not None:
         at_least("--confirm", a.confirm, 1)
-    pred = Predictor.load(a.checkpoint, a.device, a.precision)
+    pred = Predictor.load(a.checkpoint, a.device, a.precision, a.operating_point)
     ds = read_data(a)
     episodes = ds.split(a.split)
     if not episodes:
@@ -43,18 +45,19 @@ def run(a) -> None:
     if unlabelled and not a.no_labels:
         raise SpomError(f"{a.data}: episode {unlabelled[0]} has no label ('succeeded' is null); "
                         "use --no-labels to only predict")
-    probs = pred.predict_episodes(episodes, FeatureCache(cache_dir(a)))
+    cache = FeatureCache(cache_dir(a))
+    probs = pred.predict_episodes(episodes, cache)
     extra = {"representations": pred.representations, "checkpoint": str(a.checkpoint),
              "data": str(a.data), "split": a.split, "device": pred.device}
     if a.no_labels:
-        save_predictions(a.report, episodes, probs, pred.threshold, extra)
+        save_predictions(a.report, episodes, probs, pred, extra)
         print(f"wrote predictions for {len(episodes)} episodes to {a.report}")
         return
-    report = episode_report(episodes, probs, pred.threshold, extra)
+    report = episode_report(episodes, probs, pred.threshold, {**extra, **operating_points_report(pred, episodes, probs)})
     if a.video:
         from spom.video import video_report
 
-        report["video"] = video_report(pred, episodes, a.confirm, progress=True)
+        report["video"] = video_report(pred, episodes, a.confirm, cache, progress=True)
         if not report["video"]["n"]:
             raise SpomError(f"{a.data}: --video: no episode of split '{a.split}' has frames/")
     files = save_report(report, a.report, episodes, probs)
@@ -65,5 +68,6 @@ def run(a) -> None:
         print(f"video: episode accuracy {v['episode_accuracy']:.4f}, median delay {v['delay_frames_median']} "
               f"frames, false alarms {v['false_alarm_rate']:.4f}, n {v['n']} (confirm {v['confirm']}; "
               f"{v['skipped_no_frames']} episodes without frames skipped)")
+    print("operating point " + describe_realised(report["operating_point"]))
     print(f"representations used: {json.dumps(pred.representations)}; device: {pred.device}")
     print("wrote " + ", ".join(str(f) for f in files))

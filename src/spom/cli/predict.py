@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from spom.cli.common import runtime_args
+from spom.cli.common import operating_point_arg, runtime_args
 from spom.errors import SpomError
 
 
@@ -17,6 +17,7 @@ def register(sub) -> None:
     pr.add_argument("--narrative-before", default=None)
     pr.add_argument("--narrative-after", default=None)
     pr.add_argument("--json", action="store_true")
+    operating_point_arg(pr)
     runtime_args(pr)
     pr.set_defaults(func=run)
 
@@ -26,10 +27,9 @@ def run(a) -> None:
 
     if not a.instruction.strip():
         raise SpomError("--instruction: empty or whitespace-only instruction")
-    pred = Predictor.load(a.checkpoint, a.device, a.precision)
-    p = pred.predict(a.instruction, a.before, a.after, a.narrative_before, a.narrative_after)
+    pred = Predictor.load(a.checkpoint, a.device, a.precision, a.operating_point)
+    answer = pred.decide(a.instruction, a.before, a.after, a.narrative_before, a.narrative_after)
     if a.json:
-        print(json.dumps({"p_success": p, "success": p >= pred.threshold, "threshold": pred.threshold,
-                          "representations": pred.representations, "device": pred.device}))
+        print(json.dumps({**answer, "representations": pred.representations, "device": pred.device}))
     else:
-        print(f"{p:.4f}")
+        print(f"{answer['p_success']:.4f}")

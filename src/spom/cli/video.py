@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from spom.cli import common
-from spom.cli.common import runtime_args
+from spom.cli.common import operating_point_arg, runtime_args
 from spom.errors import SpomError
 
 
@@ -23,6 +23,7 @@ def register(sub) -> None:
                    help="consecutive frames at or above the threshold for the alarm "
                         "(default: the checkpoint's stream_confirm, else 2)")
     v.add_argument("--out", required=True, help="report JSON (the plot is written next to it, .png)")
+    operating_point_arg(v)
     runtime_args(v)
     v.set_defaults(func=run)
 
@@ -40,12 +41,12 @@ def run(a) -> None:
     if a.before is not None and not Path(a.before).is_file():
         raise SpomError(f"--before {a.before}: no such file")
     frames = folder_frames(a.frames, a.fps) if a.frames is not None else video_frames(a.video, a.fps)
-    pred = Predictor.load(a.checkpoint, a.device, a.precision)
+    pred = Predictor.load(a.checkpoint, a.device, a.precision, a.operating_point)
     result = video_result(pred, a.instruction, frames, a.before, a.confirm)
     files = save_video_result(result, a.out)
     alarm = result["alarm_frame"]
     when = "no success alarm" if alarm is None else f"success alarm at frame {alarm}" + (
         "" if result["frames"][alarm]["time_s"] is None else f" ({result['frames'][alarm]['time_s']:.2f} s)")
-    print(f"{len(result['frames'])} frames, {when} (threshold {result['threshold']:.3f}, "
-          f"confirm {result['confirm']}); device: {result['device']}")
+    print(f"{len(result['frames'])} frames, {when} (threshold {result['threshold']:.3f}, operating point "
+          f"{result['operating_point']}, confirm {result['confirm']}); device: {result['device']}")
     print("wrote " + ", ".join(str(f) for f in files))

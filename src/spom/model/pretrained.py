@@ -212,9 +212,21 @@ def model_card(config: dict) -> str:
         lines += [f"| {k} | {_num(test.get(k))} |" for k in ("accuracy", "balanced_accuracy", "f1", "auroc",
                                                              "ece", "brier", "n") if k in test]
         lines.append("")
-    lines += [f"Calibration: temperature {_num(config.get('temperature'))}, threshold "
-              f"{_num(config.get('threshold'))}.", "",
-              "## Licence", "", "The spom code is MIT-licensed. These weights were trained on features "
+    lines += [f"Calibration: temperature {_num(config.get('temperature'))}.", ""]
+    points = config.get("operating_points") or {}
+    if points:
+        lines += ["## Operating points (chosen on validation)", "",
+                  "`spom.load(folder, operating_point=NAME)`; `conformal:A` answers unsure between its "
+                  "two bounds.", "",
+                  "| name | success when P(success) >= | failure when P <= | target |", "|---|---|---|---|"]
+        lines += [f"| {name} | {_num(pt.get('threshold'))} | {_num(pt.get('failure_at_most'))} | "
+                  f"{_num(pt.get('target'))} |" if "unavailable" not in pt else f"| {name} | unavailable | | |"
+                  for name, pt in points.items()]
+        lines.append("")
+    if config.get("stream_confirm") is not None:
+        lines += [f"Streams: the alarm fires after {config['stream_confirm']} consecutive frames at or above "
+                  "the threshold (chosen on validation videos).", ""]
+    lines += ["## Licence", "", "The spom code is MIT-licensed. These weights were trained on features "
               "of the backbones above, which carry their own licences.", ""]
     return "\n".join(lines)
 

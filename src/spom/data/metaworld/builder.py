@@ -154,17 +154,18 @@ class _EpisodeMaker:
         env = self.env(plan.task)
         extra = {"task": plan.task, "source": "metaworld", "seed": seed, "failure_mode": mode,
                  "camera": plan.camera, "steps": run.steps, "instruction_task": said}
-        # Only the frames kept are rendered: first and last, and K evenly spaced for the test.
-        test = plan.split == "test"
-        picks = np.linspace(0, run.steps, self.opts.frames if test else 2).round().astype(int)
+        # Only the frames kept are rendered: first and last, and K evenly spaced for validation
+        # (where a stream's alarm rule is chosen) and test (where it is measured).
+        video = plan.split in ("valid", "test")
+        picks = np.linspace(0, run.steps, self.opts.frames if video else 2).round().astype(int)
         images = [env.render(run.states[i], plan.camera) for i in picks]
-        if test:
+        if video:
             # the first frame at which the instruction is fulfilled; a swapped one never is
             hits = [k for k, i in enumerate(picks) if run.success_at(i)]
             extra["success_frame"] = hits[0] if hits and not swapped else None
         return {"name": plan.name, "split": plan.split, "instruction": paraphrase(said, words),
                 "label": mode is None, "extra": extra, "before": images[0], "after": images[-1],
-                "frames": images if test else []}
+                "frames": images if video else []}
 
 
 _WORKER: _EpisodeMaker | None = None
@@ -250,7 +251,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
     with the same result as an uninterrupted one; a larger `episodes` extends a finished build.
-    Test-split episodes also get `frames` evenly spaced frames and `success_frame`.
+    Validation and test episodes also get `frames` evenly spaced frames and `success_frame`.
     Several cameras: each episode (before and after alike) is seen from one of them.
     """
     cameras = (camera,) if isinstance(camera, str) else tuple(dict.fromkeys(camera))
