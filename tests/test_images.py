@@ -1,3 +1,5 @@
+import io
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -45,3 +47,45 @@ def test_truncated_jpeg_is_an_error(tmp_path):
     (tmp_path / "t.jpg").write_bytes(data[: len(data) // 2])
     with pytest.raises(SpomError, match="t.jpg: not a readable image"):
         load_rgb(tmp_path / "t.jpg")
+
+
+def _png_header_only(width: int, height: int) -> bytes:
+    """A PNG that claims width x height pixels and holds none: what a decompression bomb's header says."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
+
+
+def test_images_over_the_pixel_limit_are_refused_before_decoding(tmp_path):
+    from spom.data.images import decode_image
+
+    bomb = tmp_path / "bomb.png"
+    bomb.write_bytes(_png_header_only(9000, 8000))  # 72 MP, a 57-byte file
+    with pytest.raises(SpomError, match=r"bomb.png: image of 9000x8000 pixels is larger than the 64,000,000"):
+        load_rgb(bomb)
+    with pytest.raises(SpomError, match="after: image of 9000x8000 pixels"):
+        decode_image(bomb.read_bytes(), "after")
+    bomb.write_bytes(_png_header_only(20000, 20000))  # PIL's own limit refuses it at open
+    with pytest.raises(SpomError, match=r"bomb.png: not a readable image .*decompression bomb"):
+        load_rgb(bomb)
+    small = io.BytesIO()
+    Image.new("RGB", (40, 30), (10, 20, 30)).save(small, format="PNG")
+    with pytest.raises(SpomError, match="larger than the 1,000-pixel limit"):
+        decode_image(small.getvalue(), "frame", max_pixels=1000)
+    assert decode_image(small.getvalue(), "frame").shape == (30, 40, 3)
+
+
+def test_encoded_bytes_load_like_files():
+    buf = io.BytesIO()
+    Image.new("LA", (8, 6), (100, 128)).save(buf, format="PNG")
+    rgb = load_rgb(buf.getvalue())
+    assert rgb.shape == (6, 8, 3) and rgb.dtype == np.uint8
+    for bad, words in ((b"", "empty image data"), (b"not an image", "not a readable image"),
+                       (buf.getvalue()[:40], "not a readable image")):
+        with pytest.raises(SpomError, match=words):
+            load_rgb(bad, "before")

@@ -1,4 +1,5 @@
-"""JSON over HTTP for the API narrators and embedders: bounded retries with exponential backoff.
+"""JSON over HTTP for the API narrators and embedders and for spom.client: bounded retries with
+exponential backoff.
 
 Rate limits (429), server errors (5xx), timeouts and dropped connections are retried, honouring
 a Retry-After header; other 4xx replies are not (retrying cannot fix the request). stdlib urllib
@@ -73,14 +74,20 @@ def _detail(body: bytes) -> str:
 def post_json(url: str, body: dict, headers: dict[str, str], policy: RetryPolicy | None = None,
               what: str = "request") -> dict:
     """POST body as JSON, return the JSON reply. Raises ApiError (one line naming `what` and url)."""
+    return request_json("POST", url, body, headers, policy, what)
+
+
+def request_json(method: str, url: str, body: dict | None = None, headers: dict[str, str] | None = None,
+                 policy: RetryPolicy | None = None, what: str = "request") -> dict:
+    """One HTTP call with a JSON reply (and a JSON body, when given), retried as the module says."""
     policy = policy or RetryPolicy()
-    data = json.dumps(body).encode()
+    data = None if body is None else json.dumps(body).encode()
+    sent = {**({"Content-Type": "application/json"} if data is not None else {}), **(headers or {})}
     last = ""
     for attempt in range(policy.attempts):
         wait = None
         try:
-            req = urllib.request.Request(url, data=data, method="POST",
-                                         headers={"Content-Type": "application/json", **headers})
+            req = urllib.request.Request(url, data=data, method=method, headers=sent)
             with urllib.request.urlopen(req, timeout=policy.timeout_s) as resp:
                 raw = resp.read()
             try:

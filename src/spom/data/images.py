@@ -56,12 +56,47 @@ def array_to_rgb(a: np.ndarray, name: str = "array") -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+# Larger images are refused before they are decoded (a 20000x20000 PNG is ~1 MB of file and
+# 1.2 GB of pixels): 64 megapixels is beyond any robot camera.
+MAX_PIXELS = 64_000_000
+
+
+def decode_image(data: bytes, name: str, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """Encoded image bytes (JPEG, PNG, ...) → HxWx3 uint8; the pixel count is checked from the
+    header, before decoding. SpomError naming the image otherwise."""
+    import io
+
+    if not isinstance(data, (bytes, bytearray, memoryview)) or not len(data):
+        raise SpomError(f"{name}: empty image data")
+    try:
+        with Image.open(io.BytesIO(data)) as img:
+            _check_pixels(img, name, max_pixels)
+            img.load()
+            return _pil_to_rgb(img, name)
+    except SpomError:
+        raise
+    except Exception as e:  # PIL raises many types for corrupt data
+        raise SpomError(f"{name}: not a readable image ({type(e).__name__}: {e})") from None
+
+
+def _check_pixels(img: Image.Image, name: str, max_pixels: int) -> None:
+    w, h = img.size
+    if w * h > max_pixels:
+        raise SpomError(f"{name}: image of {w}x{h} pixels is larger than the {max_pixels:,}-pixel limit")
+
+
 def load_rgb(image, name: str | None = None) -> np.ndarray:
-    """A path, PIL image or numpy array → HxWx3 uint8. Raises SpomError naming the input."""
+    """A path, encoded bytes, PIL image or numpy array → HxWx3 uint8. Raises SpomError naming
+    the input."""
     if isinstance(image, np.ndarray):
         return array_to_rgb(image, name or "array")
     if isinstance(image, Image.Image):
-        return _pil_to_rgb(image, name or "PIL image")
+        try:
+            return _pil_to_rgb(image, name or "PIL image")
+        except (OSError, SyntaxError, ValueError) as e:  # a lazily opened, truncated file
+            raise SpomError(f"{name or 'PIL image'}: not a readable image ({e})") from None
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        return decode_image(bytes(image), name or "image bytes")
     path = Path(image)
     name = name or str(path)
     if not path.exists():
@@ -72,9 +107,10 @@ def load_rgb(image, name: str | None = None) -> np.ndarray:
         raise SpomError(f"{name}: image file is empty")
     try:
         with Image.open(path) as img:
+            _check_pixels(img, name, MAX_PIXELS)
             img.load()
             return _pil_to_rgb(img, name)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
         raise SpomError(f"{name}: not a readable image ({e})") from None
 
 
