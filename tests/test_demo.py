@@ -23,6 +23,12 @@ def test_demo_end_to_end(tmp_path, capsys):
         assert c["n"] == report["n"] and 0 <= c["only_a_correct"] + c["only_b_correct"] <= c["n"]
         assert 0 < c["p_value"] <= 1 and f"{c['only_a_correct']} test episodes right only for λ-Repformer" in text
     assert report["representations"]["SR"] and report["representations"]["AR"] == []
+    # operating points chosen on validation, realised on test against their targets
+    points = report["operating_points"]
+    assert set(points) == {"default", "accuracy", "precision:0.95", "recall:0.95", "conformal:0.1"}
+    assert "operating points (chosen on validation" in text and "conformal:0.1" in text
+    conformal = points["conformal:0.1"]
+    assert conformal["target"] == 0.9 and 0 <= conformal["coverage"] <= 1
     pred = Predictor.load(out / "checkpoint")
     assert pred.config["dataset"]["root"] == str(out / "data")
     # A rerun reuses the dataset and the cached features.

@@ -315,6 +315,20 @@ def test_metrics_count_requests_errors_and_latency(server, client, test_episode)
     assert "spom_batch_size_count" in text and "spom_open_streams" in text
 
 
+def test_the_retry_loop_example_runs_against_the_server(server, synthetic_dataset):
+    from pathlib import Path
+
+    example = Path(__file__).parent.parent / "examples" / "retry_loop.py"
+    r = subprocess.run([sys.executable, str(example), "--url", server, "--data", str(synthetic_dataset),
+                        "--task", "drawer-open", "--tries", "3"], capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "SPOM_API_KEY": KEY})
+    lines = r.stdout.splitlines()
+    assert r.returncode in (0, 1), r.stderr
+    assert lines[0].startswith("attempt 1: '") and (" -> failure" in lines[0] or " -> success" in lines[0])
+    # it stops at the first success, or gives up after 3 attempts
+    assert (r.returncode == 0) == ("-> success" in lines[-1]) and len(lines) <= 4
+
+
 # -- the process ---------------------------------------------------------------------------------
 
 def test_sigterm_finishes_the_request_in_flight(trained_run, test_episode):

@@ -21,8 +21,8 @@ def register(sub) -> None:
     s.add_argument("--max-in-flight", type=int, default=64, help="requests in progress at once; past it 503")
     s.add_argument("--max-body-mb", type=float, default=32.0)
     s.add_argument("--max-pixels", type=int, default=25_000_000, help="per image")
-    s.add_argument("--batch-wait-ms", type=float, default=2.0,
-                   help="how long a forward waits to batch concurrent requests (0: only those already queued)")
+    s.add_argument("--batch-wait-ms", type=float, default=0.0,
+                   help="how long a forward waits for more concurrent requests (default 0: it takes the ones queued while the last forward ran)")
     s.add_argument("--max-batch", type=int, default=16, help="pairs in one forward")
     operating_point_arg(s)
     runtime_args(s)

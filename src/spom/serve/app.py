@@ -55,7 +55,7 @@ class ServeConfig:
     decode_timeout_s: float = 10.0
     max_in_flight: int = 64  # requests in progress at once; past it 503 + Retry-After
     max_batch: int = 16  # pairs in one forward of the micro-batcher
-    batch_wait_ms: float = 2.0  # how long a forward waits for more pairs (0: only those queued)
+    batch_wait_ms: float = 0.0  # how long a forward waits for more pairs (0: takes those queued meanwhile)
     max_batch_items: int = 64  # items of one /v1/predict/batch request
     max_streams: int = 64
     stream_ttl_s: float = 300.0  # an idle stream closes after this long
