@@ -164,6 +164,7 @@ def main():
     parser.add_argument("--quick", action="store_true", help="tiny sizes: only checks that the script runs")
     parser.add_argument("--seconds", type=float, default=None, help="per load level (default 20, quick 3)")
     parser.add_argument("--requests", type=int, default=None, help="for the RSS growth (default 10000, quick 300)")
+    parser.add_argument("--memory-only", action="store_true", help="only the RSS growth")
     args = parser.parse_args()
     quick = args.quick
     seconds = args.seconds or (3.0 if quick else 20.0)
@@ -188,7 +189,7 @@ def main():
 
         results = {"batched": [], "unbatched": []}
         servers = {"batched": ("--max-batch", 16), "unbatched": ("--max-batch", 1)}
-        for k in CLIENTS:
+        for k in () if args.memory_only else CLIENTS:
             for mode, extra in servers.items():
                 proc, url = start(ckpt, *extra)
                 load(url, 1, 1.0, pairs)  # warm-up
@@ -197,9 +198,11 @@ def main():
 
         proc, url = start(ckpt)
         unexpected = mixed_requests(url, 200, pairs)  # warm-up: allocator pools, caches
-        rss_before = rss_mb(proc.pid)
-        unexpected += mixed_requests(url, n_mixed, pairs)
-        rss_after = rss_mb(proc.pid)
+        rss = [rss_mb(proc.pid)]  # after the warm-up, then after each quarter of the requests
+        for _ in range(4):
+            unexpected += mixed_requests(url, n_mixed // 4, pairs)
+            rss.append(rss_mb(proc.pid))
+        rss_before, rss_after = rss[0], rss[-1]
         stop(proc)
 
     rows = []
@@ -209,20 +212,22 @@ def main():
                      (f"{mode}, {r['clients']:>2} clients: p50 / p99 (ms)", f"{r['p50_ms']:.1f} / {r['p99_ms']:.1f}"),
                      (f"{mode}, {r['clients']:>2} clients: errors", r["errors"])]
     rows += [("mixed requests for the RSS figure", n_mixed), ("unexpected replies among them", unexpected),
-             ("server RSS after warm-up (MB)", rss_before), ("server RSS after the requests (MB)", rss_after)]
+             ("server RSS after warm-up (MB)", rss_before),
+             ("server RSS after each quarter (MB)", " / ".join(f"{r:.0f}" for r in rss[1:]))]
     by = {mode: {r["clients"]: r for r in rs} for mode, rs in results.items()}
     data = {"results": results, "seconds_per_level": seconds, "rss_before_mb": rss_before,
-            "rss_after_mb": rss_after, "mixed_requests": n_mixed, "unexpected": unexpected,
+            "rss_after_mb": rss_after, "rss_quarters_mb": rss[1:], "mixed_requests": n_mixed, "unexpected": unexpected,
             "cpu_count": os.cpu_count()}
-    report("serve", rows, data, started, quick)
-    for k in CLIENTS:
+    report("serve_memory" if args.memory_only else "serve", rows, data, started, quick)
+    for k in () if args.memory_only else CLIENTS:
         b, u = by["batched"][k], by["unbatched"][k]
         print(f"{k:>2} clients: batched {b['rps']:.1f} req/s (p50 {b['p50_ms']:.0f} ms, p99 {b['p99_ms']:.0f} ms), "
               f"unbatched {u['rps']:.1f} req/s (p50 {u['p50_ms']:.0f} ms, p99 {u['p99_ms']:.0f} ms); "
               f"batched / unbatched throughput {b['rps'] / u['rps']:.2f}")
     total_errors = sum(r["errors"] for rs in results.values() for r in rs) + unexpected
     print(f"errors: {total_errors}")
-    print(f"server RSS growth over {n_mixed:,} requests: {rss_after - rss_before:+.1f} MB")
+    print(f"server RSS growth over {n_mixed:,} requests: {rss_after - rss_before:+.1f} MB "
+          f"(by quarter: {', '.join(f'{b - a:+.1f}' for a, b in zip(rss, rss[1:]))} MB)")
     return 1 if total_errors else 0
 
 
