@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,9 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff"}
 
 
 def is_image_file(path: Path) -> bool:
-    return path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES
+    """An image's name, on something that is not a folder: a device or a FIFO named 0.jpg counts,
+    so that reading it is refused with the reason (check_image_file) rather than passed over."""
+    return path.suffix.lower() in IMAGE_SUFFIXES and path.exists() and not path.is_dir()
 
 
 def _pil_to_rgb(img: Image.Image, name: str) -> np.ndarray:
@@ -47,7 +51,11 @@ def array_to_rgb(a: np.ndarray, name: str = "array") -> np.ndarray:
     elif np.issubdtype(a.dtype, np.floating):
         if not np.isfinite(a).all():
             raise SpomError(f"{name}: image array holds NaN or infinite values")
-        a = (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        low, high = float(a.min()), float(a.max())
+        if low < 0.0 or high > 1.0:  # clipping 0-255 data would turn the image white
+            got = f"max {high}" if high > 1.0 else f"min {low}"
+            raise SpomError(f"{name}: float images must be in [0, 1] (got {got}; pass uint8 for 0-255)")
+        a = (a * 255.0 + 0.5).astype(np.uint8)
     elif a.dtype != np.uint8:
         raise SpomError(f"{name}: unsupported image dtype {a.dtype}")
     if a.shape[2] == 4:
@@ -59,6 +67,30 @@ def array_to_rgb(a: np.ndarray, name: str = "array") -> np.ndarray:
 # Larger images are refused before they are decoded (a 20000x20000 PNG is ~1 MB of file and
 # 1.2 GB of pixels): 64 megapixels is beyond any robot camera.
 MAX_PIXELS = 64_000_000
+# Larger image files are refused before they are opened: no camera frame comes near it.
+MAX_FILE_BYTES = 256 * 2**20
+
+
+def check_image_file(path, name: str | None = None) -> None:
+    """SpomError naming the file unless `path` is, after symlinks, a regular file of 1 byte to
+    MAX_FILE_BYTES: a device (/dev/zero never ends) or a FIFO (blocks whoever opens it) is
+    refused from its stat alone, before anything is read."""
+    name = name or str(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise SpomError(f"{name}: image file not found") from None
+    except OSError as e:
+        raise SpomError(f"{name}: cannot read image file ({e.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise SpomError(f"{name}: is a folder, not an image file")
+    if not stat.S_ISREG(st.st_mode):
+        raise SpomError(f"{name}: not a regular file")
+    if st.st_size == 0:
+        raise SpomError(f"{name}: image file is empty")
+    if st.st_size > MAX_FILE_BYTES:
+        raise SpomError(f"{name}: image file of {st.st_size / 2**20:.0f} MB is larger than the "
+                        f"{MAX_FILE_BYTES // 2**20} MB limit")
 
 
 def decode_image(data: bytes, name: str, max_pixels: int = MAX_PIXELS) -> np.ndarray:
@@ -99,12 +131,7 @@ def load_rgb(image, name: str | None = None) -> np.ndarray:
         return decode_image(bytes(image), name or "image bytes")
     path = Path(image)
     name = name or str(path)
-    if not path.exists():
-        raise SpomError(f"{name}: image file not found")
-    if path.is_dir():
-        raise SpomError(f"{name}: is a folder, not an image file")
-    if path.stat().st_size == 0:
-        raise SpomError(f"{name}: image file is empty")
+    check_image_file(path, name)
     try:
         with Image.open(path) as img:
             _check_pixels(img, name, MAX_PIXELS)
@@ -115,13 +142,17 @@ def load_rgb(image, name: str | None = None) -> np.ndarray:
 
 
 def image_error(path: Path) -> str | None:
-    """None when the image file verifies (header and structure, without decoding), else the
-    name of PIL's error."""
+    """None when the image file decodes whole, else why not ("not a regular file", "OSError:
+    image file is truncated ..."). A full decode: a truncated JPEG passes PIL's verify()."""
     try:
+        check_image_file(path)
         with Image.open(path) as img:
-            img.verify()
+            _check_pixels(img, str(path), MAX_PIXELS)
+            img.load()
+    except SpomError as e:
+        return str(e).removeprefix(f"{path}: ")
     except Exception as e:  # PIL raises many types for corrupt files
-        return type(e).__name__
+        return f"{type(e).__name__}: {e}"
     return None
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from spom.atomic import atomic_write_json, replace_dir
 from spom.data.episode import Episode
-from spom.data.images import image_error, is_image_file, save_jpeg
+from spom.data.images import check_image_file, image_error, is_image_file, save_jpeg
 from spom.data.io import read_json
 from spom.errors import SpomError
 
@@ -219,6 +219,7 @@ class DatasetWriter:
 
 def _put_image(img, stem: Path, link: bool = False) -> None:
     if isinstance(img, (str, Path)):
+        check_image_file(img)  # copying a FIFO or /dev/zero would never end
         target = stem.with_suffix(Path(img).suffix.lower())
         if link:
             target.symlink_to(Path(img).resolve())

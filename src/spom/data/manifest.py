@@ -3,8 +3,8 @@
 Optional columns: split (train/valid/test; rows without one go to `default_split`), task; any
 other column is kept in the episode's info entry. Relative image paths resolve against the
 manifest's folder. A row without a label (no column, or an empty cell) is unlabelled: such a
-dataset serves `spom predict` and `spom eval --no-labels` only. Every row is checked before
-anything is written, so a bad manifest leaves the output folder as it was.
+dataset serves `spom predict` and `spom eval --no-labels` only. Every row is checked, each image
+decoded whole, before anything is written, so a bad manifest leaves the output folder as it was.
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def _image(value, base: Path, where: str) -> Path:
         raise SpomError(f"{where}: empty image path")
     p = Path(value.strip())
     p = p if p.is_absolute() else base / p
-    if not p.is_file():
+    if not p.exists():
         raise SpomError(f"{where}: image file not found: {p}")
     if p.suffix.lower() not in IMAGE_SUFFIXES:
         raise SpomError(f"{where}: {p.name} is not an image file ({', '.join(sorted(IMAGE_SUFFIXES))})")
