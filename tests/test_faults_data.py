@@ -63,6 +63,61 @@ def _mine(out):
     (out / "test" / "mine" / "notes.txt").write_text("mine")
 
 
+# 1. User data deleted
+
+def test_import_into_a_folder_that_is_not_a_spom_build_is_refused_untouched(ok_csv, tmp_path, capsys):
+    out = tmp_path / "v"
+    _mine(out)
+    before = _tree(out)
+    code, _, err = _import(capsys, ok_csv, out)
+    _refused(code, err, str(out), "not empty")
+    assert _tree(out) == before
+
+
+def test_rerun_keeps_folders_spom_did_not_write(ok_csv, tmp_path, capsys):
+    out = tmp_path / "v"
+    assert _import(capsys, ok_csv, out)[0] == 0
+    _mine(out)
+    code, _, err = _import(capsys, ok_csv, out)
+    assert code == 0, err
+    assert (out / "test/mine/notes.txt").read_text() == "mine"
+    assert len(read_dataset(out).all_episodes()) == 2
+
+
+def test_a_refused_build_deletes_nothing(ok_csv, shots, tmp_path, capsys):
+    out = tmp_path / "v"
+    assert _import(capsys, ok_csv, out)[0] == 0
+    _mine(out)
+    before = _tree(out)
+    other = _manifest(shots.parent / "other.csv", ["push it,shots/1.jpg,shots/0.jpg,1"])
+    code, _, err = _import(capsys, other, out)
+    _refused(code, err, "holds another import")
+    code, _, err = run(capsys, "data", "metaworld", "--out", out, "--episodes", 1)
+    _refused(code, err, "another build")
+    assert _tree(out) == before
+
+
+def test_metaworld_refuses_a_folder_that_is_not_a_spom_build(tmp_path, capsys):
+    out = tmp_path / "v"
+    _mine(out)
+    before = _tree(out)
+    code, _, err = run(capsys, "data", "metaworld", "--out", out, "--episodes", 1)
+    _refused(code, err, str(out), "not empty")
+    assert _tree(out) == before
+
+
+# 2. --out an existing file
+
+@pytest.mark.parametrize("command", ["import", "metaworld"])
+def test_out_that_is_a_file_is_one_line(ok_csv, tmp_path, capsys, command):
+    f = tmp_path / "f.txt"
+    f.write_text("keep")
+    args = ["--manifest", ok_csv] if command == "import" else ["--episodes", 1]
+    code, _, err = run(capsys, "data", command, *args, "--out", f)
+    _refused(code, err, str(f), "is a file")
+    assert f.read_text() == "keep"
+
+
 # 5. Truncated images
 
 def test_truncated_jpeg_in_a_manifest_is_refused(shots, tmp_path, capsys):

@@ -1,5 +1,6 @@
 import json
-import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -100,15 +101,37 @@ def test_bad_info_json_and_missing_folder(tmp_path):
         read_dataset(tmp_path)
 
 
-def test_writer_removes_half_written_episodes_on_reopen(tmp_path):
+def test_writer_removes_what_a_killed_build_left_and_nothing_else(tmp_path):
     root = _write(tmp_path / "d", n=2)
-    # Killed mid-episode: a temp folder, and a renamed folder whose info entry never landed.
-    (root / "train/.tmp-episode2").mkdir()
-    shutil.copytree(root / "train/episode1", root / "train/episode3")
+    (root / "train/mine").mkdir()
+    (root / "train/mine/notes.txt").write_text("mine")
+    # Killed twice over: after an episode's folder was renamed into place but before info.json
+    # listed it, and in the middle of writing the next one (its temp folder half full).
+    code = (f"import os, numpy as np\n"
+            f"import spom.data.layout as layout\n"
+            f"w = layout.DatasetWriter({str(root)!r})\n"
+            f"w.FLUSH_EVERY_S = float('inf')\n"
+            f"img = np.zeros((8, 8, 3), np.uint8)\n"
+            f"w.write('episode2', 'train', 'x', img, img, True)\n"
+            f"layout.save_jpeg = lambda *a: os._exit(1)\n"
+            f"w.write('episode3', 'train', 'x', img, img, True)\n")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 1
+    assert {"episode2", ".tmp-episode3"} <= {p.name for p in (root / "train").iterdir()}
     w = DatasetWriter(root)
-    assert w.has("episode1") and not w.has("episode3")
-    assert sorted(p.name for p in (root / "train").iterdir()) == ["episode0", "episode1"]
-    assert not read_dataset(root).problems
+    assert w.has("episode1") and not w.has("episode2")
+    assert sorted(p.name for p in (root / "train").iterdir()) == ["episode0", "episode1", "mine"]
+    assert (root / "train/mine/notes.txt").read_text() == "mine"
+    assert [p.split(":")[0] for p in read_dataset(root).problems] == ["mine"]
+
+
+def test_writer_never_writes_over_a_folder_it_did_not_write(tmp_path):
+    root = _write(tmp_path / "d", n=2)
+    (root / "train/episode5").mkdir()
+    (root / "train/episode5/notes.txt").write_text("mine")
+    img = np.zeros((8, 8, 3), np.uint8)
+    with DatasetWriter(root) as w, pytest.raises(SpomError, match="episode5: already exists"):
+        w.write("episode5", "train", "x", img, img, True)
+    assert (root / "train/episode5/notes.txt").read_text() == "mine"
 
 
 def test_dataset_holding_only_some_splits_is_not_malformed(tmp_path):

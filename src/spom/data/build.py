@@ -4,7 +4,8 @@ A build is a pure function of its options: every choice is drawn from generators
 seed and what is being chosen, and the output is written episode by episode through
 DatasetWriter, which keeps whole episodes only. card.json records the options before the first
 episode, so a rerun on the same folder continues the same build and one with other options is
-refused instead of mixing two builds.
+refused instead of mixing two builds. Every refusal comes before anything in the folder is
+touched.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 from spom.data.card import CARD_NAME, write_card
 from spom.data.io import read_json
-from spom.data.layout import DatasetWriter
+from spom.data.layout import DatasetWriter, existing_info
 from spom.errors import SpomError
 
 
@@ -45,13 +46,14 @@ def resumable_build(out: Path, card: dict, refused: str, link: bool = False,
     (the card, then the dataset's statistics) before and after the body; the body writes the
     episodes still missing and may add to `card`.
 
-    Episodes already in the folder must come from the same build: key(the card's previous
-    build options) == key(card["build"]), else SpomError "<out>: <refused>". On an error or
-    Ctrl-C what was written is kept and the final card is not written."""
-    writer = DatasetWriter(out, link=link)
-    if writer.info and key(previous_build(out)) != key(card["build"]):
+    `out` must be new, empty or a dataset folder (else SpomError); episodes already in it must
+    come from the same build: key(the card's previous build options) == key(card["build"]),
+    else SpomError "<out>: <refused>". On an error or Ctrl-C what was written is kept and the
+    final card is not written."""
+    out = Path(out)
+    if existing_info(out) and key(previous_build(out)) != key(card["build"]):
         raise SpomError(f"{out}: {refused}")
-    writer.flush()  # an info.json from the start, even for an empty build
+    writer = DatasetWriter(out, link=link)  # only now: opening removes unfinished episodes
     write_card(out, card)  # the options before the first episode: a resumed build checks them
     with writer:  # flushes on the way out, also on an error or Ctrl-C
         yield writer

@@ -102,7 +102,8 @@ def read_dataset(root, strict: bool = False) -> Dataset:
                         key=lambda p: _episode_sort_key(p.name)):
             seen.add(d.name)
             if d.name not in info:
-                problems.append(f"{d.name}: folder has no entry in {info_path.name}")
+                if any(d.iterdir()):  # an empty folder without an entry holds no episode at all
+                    problems.append(f"{d.name}: folder has no entry in {info_path.name}")
                 continue
             ep, why = _load_episode(d.name, d, info[d.name], split)
             if why:
@@ -154,31 +155,59 @@ def problems_summary(ds: Dataset) -> str:
     return f"skipped {len(ds.problems)} malformed episode(s): {parts}"
 
 
+def existing_info(root: Path) -> dict:
+    """The info entries of the dataset a writer would continue at `root` ({} for a new or empty
+    folder). SpomError for a file, or for a folder holding anything but a dataset: spom writes
+    only into folders that are empty or hold its own layout."""
+    if root.exists() and not root.is_dir():
+        raise SpomError(f"{root}: is a file, not a dataset folder")
+    info_path = root / "info.json"
+    if info_path.is_file():
+        return _read_info(info_path)
+    if root.is_dir() and any(root.iterdir()):
+        raise SpomError(f"{root}: folder is not empty and holds no dataset (no info.json); "
+                        "use a new or empty folder")
+    return {}
+
+
 class DatasetWriter:
     """Writes the SP-RT-1 layout one episode at a time, resumably.
 
     An episode's folder is written under a temp name and renamed into place, then info.json is
     rewritten atomically (at most once a second, and on flush()); an interrupted build therefore
-    leaves only whole episodes, and a folder without an info entry (killed before its entry was
-    flushed) is removed on the next open and rebuilt.
+    leaves only whole episodes. Each episode is noted in PENDING before its folder is made, and
+    the note is dropped once info.json lists it: on the next open, the folders of noted episodes
+    without an entry (killed before it was flushed) are removed and rebuilt. Nothing else is
+    ever removed: folders spom did not write stay as they are.
     """
 
     FLUSH_EVERY_S = 1.0  # rewriting info.json per episode would cost O(n²) over a large build
+    PENDING = ".spom-pending"  # "<split>/<name>" per line
 
     def __init__(self, root, link: bool = False):
         self.root = Path(root)
         self.link = link  # image files are symlinked instead of copied
+        self.info: dict = existing_info(self.root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.info_path = self.root / "info.json"
-        self.info: dict = _read_info(self.info_path) if self.info_path.exists() else {}
+        self._pending = self.root / self.PENDING
         self._flushed_at = 0.0
-        for split in SPLITS:
-            folder = self.root / split
-            if not folder.is_dir():
+        self._remove_unfinished()
+        if not self.info_path.exists():
+            self.flush()  # the folder is a dataset from the start: a rerun after a kill may continue it
+
+    def _remove_unfinished(self) -> None:
+        if not self._pending.is_file():
+            return
+        for line in self._pending.read_text().splitlines():
+            split, _, name = line.partition("/")
+            if split not in SPLITS or not _plain_name(name):
                 continue
-            for d in folder.iterdir():
-                if d.is_dir() and (d.name.startswith(".tmp-") or d.name not in self.info):
+            unfinished = [f".tmp-{name}"] + ([] if name in self.info else [name])
+            for d in (self.root / split / n for n in unfinished):
+                if d.is_dir() and not d.is_symlink():
                     shutil.rmtree(d)
+        self._pending.unlink()
 
     def __enter__(self) -> "DatasetWriter":
         return self
@@ -195,17 +224,28 @@ class DatasetWriter:
         encoded JPEG/PNG bytes (written as is)."""
         if split not in SPLITS:
             raise SpomError(f"unknown split {split!r} (expected one of {', '.join(SPLITS)})")
+        if not _plain_name(name):
+            raise SpomError(f"episode name {name!r}: must be a plain folder name")
         final = self.root / split / name
+        if (final.exists() or final.is_symlink()) and name not in self.info:
+            raise SpomError(f"{final}: already exists and is not an episode of this dataset; "
+                            "move it elsewhere")
+        with open(self._pending, "a") as f:  # before anything is made: a kill leaves it noted
+            f.write(f"{split}/{name}\n")
         tmp = self.root / split / f".tmp-{name}"
-        if tmp.exists():
+        if tmp.exists():  # spom's own temp name: what an interrupted write of `name` left
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
-        _put_image(before, tmp / "0", self.link)
-        _put_image(after, tmp / "1", self.link)
-        if len(frames):
-            (tmp / "frames").mkdir()
-            for i, f in enumerate(frames):
-                _put_image(f, tmp / "frames" / f"{i:03d}", self.link)
+        try:
+            _put_image(before, tmp / "0", self.link)
+            _put_image(after, tmp / "1", self.link)
+            if len(frames):
+                (tmp / "frames").mkdir()
+                for i, f in enumerate(frames):
+                    _put_image(f, tmp / "frames" / f"{i:03d}", self.link)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         replace_dir(tmp, final)
         self.info[name] = {"description": instruction, "succeeded": label, **(extra or {})}
         if time.monotonic() - self._flushed_at > self.FLUSH_EVERY_S:
@@ -214,7 +254,12 @@ class DatasetWriter:
     def flush(self) -> None:
         ordered = dict(sorted(self.info.items(), key=lambda kv: _episode_sort_key(kv[0])))
         atomic_write_json(self.info_path, ordered)
+        self._pending.unlink(missing_ok=True)  # every noted episode is in info.json now
         self._flushed_at = time.monotonic()
+
+
+def _plain_name(name: str) -> bool:
+    return bool(name) and name == Path(name).name and not name.startswith(".") and "\n" not in name
 
 
 def _put_image(img, stem: Path, link: bool = False) -> None:
