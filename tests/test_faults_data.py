@@ -118,6 +118,28 @@ def test_out_that_is_a_file_is_one_line(ok_csv, tmp_path, capsys, command):
     assert f.read_text() == "keep"
 
 
+# 4. Labels changed silently
+
+@pytest.mark.parametrize("column, value", [("succeeded", "false"), ("description", "push the button"),
+                                           ("manifest_line", "7")])
+def test_a_column_named_like_an_episode_field_is_refused(shots, tmp_path, capsys, column, value):
+    csv = _manifest(shots.parent / "runs.csv", [f"open the drawer,shots/0.jpg,shots/1.jpg,1,{value}"],
+                    f"instruction,before,after,label,{column}")
+    jsonl = shots.parent / "runs.jsonl"
+    jsonl.write_text(json.dumps({"instruction": "open the drawer", "before": "shots/0.jpg",
+                                 "after": "shots/1.jpg", "label": True, column: value}) + "\n")
+    for manifest in (csv, jsonl):
+        code, _, err = _import(capsys, manifest, tmp_path / "out")
+        _refused(code, err, manifest.name, f"'{column}'")
+        assert not (tmp_path / "out").exists()
+
+
+def test_writer_refuses_extra_fields_that_would_replace_the_label(tmp_path):
+    img = np.zeros((8, 8, 3), np.uint8)
+    with DatasetWriter(tmp_path / "d") as w, pytest.raises(SpomError, match="succeeded"):
+        w.write("episode0", "test", "open it", img, img, True, {"succeeded": "false"})
+
+
 # 5. Truncated images
 
 def test_truncated_jpeg_in_a_manifest_is_refused(shots, tmp_path, capsys):

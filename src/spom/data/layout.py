@@ -226,6 +226,10 @@ class DatasetWriter:
             raise SpomError(f"unknown split {split!r} (expected one of {', '.join(SPLITS)})")
         if not _plain_name(name):
             raise SpomError(f"episode name {name!r}: must be a plain folder name")
+        clash = sorted({"description", "succeeded"} & set(extra or {}))
+        if clash:
+            raise SpomError(f"{name}: extra field {clash[0]!r} would replace the episode's "
+                            "instruction or label")
         final = self.root / split / name
         if (final.exists() or final.is_symlink()) and name not in self.info:
             raise SpomError(f"{final}: already exists and is not an episode of this dataset; "

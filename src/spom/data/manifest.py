@@ -1,10 +1,12 @@
 """A user's own data: a CSV or JSON-lines manifest of (instruction, before, after, label) rows.
 
 Optional columns: split (train/valid/test; rows without one go to `default_split`), task; any
-other column is kept in the episode's info entry. Relative image paths resolve against the
-manifest's folder. A row without a label (no column, or an empty cell) is unlabelled: such a
-dataset serves `spom predict` and `spom eval --no-labels` only. Every row is checked, each image
-decoded whole, before anything is written, so a bad manifest leaves the output folder as it was.
+other column is kept in the episode's info entry, except the fields the import writes there
+itself (RESERVED): such a column is refused, never let replace the instruction or the label.
+Relative image paths resolve against the manifest's folder. A row without a label (no column,
+or an empty cell) is unlabelled: such a dataset serves `spom predict` and `spom eval
+--no-labels` only. Every row is checked, each image decoded whole, before anything is written,
+so a bad manifest leaves the output folder as it was.
 """
 
 from __future__ import annotations
@@ -24,6 +26,10 @@ from spom.data.layout import SPLITS
 from spom.errors import SpomError
 
 REQUIRED = ("instruction", "before", "after")
+# info-entry fields the import writes itself, and the column that gives each
+RESERVED = {"description": "the instruction column is 'instruction'",
+            "succeeded": "the label column is 'label'",
+            "manifest_line": "spom records each row's line there"}
 _TRUE, _FALSE = {"true", "1", "yes", "success", "succeeded"}, {"false", "0", "no", "failure", "failed"}
 
 
@@ -102,6 +108,10 @@ def read_manifest(path, default_split: str = "test") -> list[Row]:
         missing = [c for c in REQUIRED if c not in rec]
         if missing:
             raise SpomError(f"{where}: no field {', '.join(missing)}")
+        reserved = [c for c in RESERVED if c in rec]
+        if reserved:
+            raise SpomError(f"{where}: column '{reserved[0]}' would replace the episode's own field "
+                            f"({RESERVED[reserved[0]]}); rename or drop it")
         text = rec["instruction"]
         if not isinstance(text, str) or not text.strip():
             raise SpomError(f"{where}: empty instruction")
