@@ -118,6 +118,47 @@ def test_out_that_is_a_file_is_one_line(ok_csv, tmp_path, capsys, command):
     assert f.read_text() == "keep"
 
 
+# 3. Outputs never overwrite inputs
+
+def test_eval_never_overwrites_its_inputs(trained_run, synthetic_dataset, tmp_path, capsys):
+    data = tmp_path / "d"
+    shutil.copytree(synthetic_dataset, data)
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(trained_run / "checkpoint", ckpt)
+    kept = {**_tree(data), **_tree(ckpt)}
+    for report in (data / "info.json", data / "eval.json", ckpt / "config.json"):
+        code, _, err = run(capsys, "eval", "--checkpoint", ckpt, "--data", data, "--report", report,
+                           "--cache", tmp_path / "c", "--device", "cpu")
+        _refused(code, err, str(report))
+    assert {**_tree(data), **_tree(ckpt)} == kept
+
+
+def test_video_never_overwrites_its_inputs(trained_run, test_episode, tmp_path, capsys):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    shutil.copy(test_episode.before, frames / "000.jpg")
+    shutil.copy(test_episode.after, frames / "001.jpg")
+    before = tmp_path / "shot.png"
+    Image.open(test_episode.before).save(before)
+    kept = {**_tree(frames), "shot.png": before.read_bytes()}
+    # shot.json's plot is shot.png (the --before image); a plot in frames/ would be a frame next time
+    for out in (tmp_path / "shot.json", frames / "000.jpg", frames / "r.json"):
+        code, _, err = run(capsys, "video", "--checkpoint", trained_run, "--instruction", test_episode.instruction,
+                           "--frames", frames, "--before", before, "--out", out, "--device", "cpu")
+        _refused(code, err, str(out))
+    assert {**_tree(frames), "shot.png": before.read_bytes()} == kept
+
+
+def test_train_never_writes_into_its_dataset(synthetic_dataset, tmp_path, capsys):
+    data = tmp_path / "d"
+    shutil.copytree(synthetic_dataset, data)
+    kept = _tree(data)
+    code, _, err = run(capsys, "train", "--data", data, "--out", data, "--epochs", 1,
+                       "--cache", tmp_path / "c", "--device", "cpu")
+    _refused(code, err, str(data))
+    assert _tree(data) == kept
+
+
 # 4. Labels changed silently
 
 @pytest.mark.parametrize("column, value", [("succeeded", "false"), ("description", "push the button"),

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import sys
+from pathlib import Path
 
 from spom.errors import SpomError
 
@@ -56,3 +58,35 @@ def at_least(name: str, value: int, low: int) -> None:
     if value < low:
         raise SpomError(f"{name}: must be at least {low} (got {value})")
 
+
+
+def refuse_overwriting_inputs(outputs: dict[str, list], inputs: list) -> None:
+    """Outputs never replace what a command reads. outputs: {flag: [its path, the files written
+    beside it]}; inputs: files, and folders (the dataset, the frames) nothing may be written
+    into. SpomError naming the flag, the output and the input, before anything is written.
+    Symlinks are followed."""
+    for flag, (given, *beside) in outputs.items():
+        for out in map(Path, [given, *beside]):
+            what = f"{flag} {given}" + ("" if out == Path(given) else f": its {out.name}")
+            real = Path(os.path.realpath(out))
+            for inp in map(Path, inputs):
+                where = Path(os.path.realpath(inp))
+                if real == where:
+                    raise SpomError(f"{what} would overwrite the input {inp}; write it elsewhere")
+                if where.is_dir() and where in real.parents:
+                    raise SpomError(f"{what} would be inside the input folder {inp}; write it elsewhere")
+
+
+def output_file(flag: str, path) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        raise SpomError(f"{flag} {p}: is a folder; give a file name")
+    return p
+
+
+def checkpoint_inputs(checkpoint) -> list:
+    """The checkpoint folder that --checkpoint names, when it is a local one (for
+    refuse_overwriting_inputs); a Hub repo id lives in the Hub cache."""
+    from spom.model.pretrained import resolve
+
+    return [resolve(checkpoint)] if Path(checkpoint).exists() else []

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 
-from spom.cli.common import at_least, cache_dir, dataset_args, operating_point_arg, runtime_args, read_data
+from spom.cli.common import (at_least, cache_dir, checkpoint_inputs, dataset_args, operating_point_arg,
+                             output_file, read_data, refuse_overwriting_inputs, runtime_args)
 from spom.errors import SpomError
 
 
@@ -36,6 +37,9 @@ def run(a) -> None:
         raise SpomError("--video needs labels (it scores the alarm against them): drop --no-labels")
     if a.confirm is not None:
         at_least("--confirm", a.confirm, 1)
+    path = output_file("--report", a.report)
+    pngs = [path.with_name(f"{path.stem}_{kind}.png") for kind in ("confusion", "reliability")]  # write_report's
+    refuse_overwriting_inputs({"--report": [path, *pngs]}, [a.data, *checkpoint_inputs(a.checkpoint)])
     pred = Predictor.load(a.checkpoint, a.device, a.precision, a.operating_point)
     ds = read_data(a)
     episodes = ds.split(a.split)

@@ -10,7 +10,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from spom.cli.common import cache_dir, dataset_args, runtime_args, read_data, split_csv
+from spom.cli.common import cache_dir, dataset_args, read_data, refuse_overwriting_inputs, runtime_args, split_csv
 from spom.errors import SpomError
 
 # flag → the config field it sets (the same as --set field=value)
@@ -72,6 +72,9 @@ def run(a) -> None:
     from spom.experiment import train_run
     from spom.metrics import format_mean_std
 
+    if Path(a.out).exists() and not Path(a.out).is_dir():
+        raise SpomError(f"--out {a.out}: is a file; give a run folder")
+    refuse_overwriting_inputs({"--out": [a.out]}, [a.data])  # a run is never written into its dataset
     preset = chosen_preset(a)
     device = resolve_device(a.device)  # a missing device is an error before any work
     ds = read_data(a)
