@@ -271,3 +271,25 @@ def test_float_arrays_outside_0_1_are_refused_not_clipped():
     assert (load_rgb(np.full((4, 4, 3), 0.5)) == 128).all()
 
 
+# 7. Every option says what it does, and its default
+
+def _subparser(*path):
+    from spom.cli import build_parser
+
+    p = build_parser()
+    for name in path:
+        p = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction)).choices[name]
+    return p
+
+
+@pytest.mark.parametrize("path", [("data", "metaworld"), ("data", "rt1"), ("data", "lerobot"), ("data", "import"),
+                                  ("eval",), ("video",), ("train",), ("narrate",)], ids=" ".join)
+def test_every_option_has_help_and_shows_its_default(path):
+    p = _subparser(*path)
+    p.format_help()  # every %(default)s formats
+    for a in p._actions:
+        if not a.option_strings or a.option_strings == ["-h", "--help"]:
+            continue
+        assert a.help, f"{' '.join(path)} {a.option_strings[0]}: no help"
+        if not a.required and a.default not in (None, False, [], argparse.SUPPRESS):
+            assert "default" in a.help, f"{' '.join(path)} {a.option_strings[0]}: default {a.default!r} not shown"

@@ -18,10 +18,11 @@ def dataset_args(q) -> None:
 def runtime_args(q, precision: bool = True) -> None:
     """Where and how the models of a command run: --device, --precision (spom.device) and
     --threads (main() gives torch that many threads, spom.threads, before the command runs)."""
-    q.add_argument("--device", default="auto", help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps")
+    q.add_argument("--device", default="auto", help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps (default: %(default)s)")
     if precision:
         q.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
-                       help="autocast of backbones and decoder (fp16 training uses loss scaling)")
+                       help="autocast of backbones and decoder (fp16 training uses loss scaling) "
+                            "(default: %(default)s)")
     q.add_argument("--threads", type=int, default=None, metavar="N",
                    help="CPU threads for torch (default: the cores free now: CPU affinity and "
                         "cgroup quota, less the cores other processes keep busy)")
@@ -31,7 +32,8 @@ def operating_point_arg(q) -> None:
     q.add_argument("--operating-point", default="default", metavar="NAME",
                    help="how P(success) becomes a decision, chosen on the checkpoint's validation scores: "
                         "default (P >= 0.5), accuracy, precision:X (e.g. precision:0.95), recall:X, "
-                        "conformal:A (answers 'unsure' where neither label is certain at level A) or threshold:T")
+                        "conformal:A (answers 'unsure' where neither label is certain at level A) or threshold:T "
+                        "(default: %(default)s)")
 
 
 def read_data(a):

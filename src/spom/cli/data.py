@@ -5,25 +5,33 @@ from __future__ import annotations
 from pathlib import Path
 
 
+OUT_HELP = ("output folder (SP-RT-1 layout + card.json): new, empty, or an earlier build with the "
+            "same options, which is continued")
+D = " (default: %(default)s)"
+
+
 def register(sub) -> None:
     data = sub.add_parser("data", help="build datasets").add_subparsers(dest="source", required=True)
     mw = data.add_parser("metaworld", help="SP-MW: success prediction data from Meta-World rollouts")
-    mw.add_argument("--out", required=True)
-    mw.add_argument("--episodes", type=int, default=200)
-    mw.add_argument("--tasks", nargs="+", default=None)
+    mw.add_argument("--out", required=True, help=OUT_HELP)
+    mw.add_argument("--episodes", type=int, default=200,
+                    help="episodes in all; a larger number extends a finished build" + D)
+    mw.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
+                    help="Meta-World tasks, e.g. drawer-open drawer-close (default: the 27 reliable ones)")
     mw.add_argument("--camera", nargs="+", default=["corner"],
-                    help="one or more cameras; with several, each episode uses one of them")
-    mw.add_argument("--size", type=int, default=224)
-    mw.add_argument("--seed", type=int, default=0)
-    mw.add_argument("--workers", type=int, default=2)
-    mw.add_argument("--frames", type=int, default=16, help="video frames per validation and test episode (their `frames/`)")
+                    help="one or more cameras; with several, each episode uses one of them" + D)
+    mw.add_argument("--size", type=int, default=224, help="image width and height in pixels" + D)
+    mw.add_argument("--seed", type=int, default=0, help="seed of every choice: same seed, same files" + D)
+    mw.add_argument("--workers", type=int, default=2, help="parallel simulator processes" + D)
+    mw.add_argument("--frames", type=int, default=16,
+                    help="video frames per validation and test episode (their `frames/`)" + D)
     mw.set_defaults(func=metaworld)
 
     rt = data.add_parser("rt1", help="SP-RT-1 from RT-1 (fractal20220817_data), RLDS or LeRobot")
     _recipe_args(rt)
-    rt.add_argument("--format", choices=["rlds", "lerobot"], default="rlds")
-    rt.add_argument("--split", default="train", help="RLDS split to read")
-    rt.add_argument("--camera", default="observation.images.image", help="LeRobot camera key")
+    rt.add_argument("--format", choices=["rlds", "lerobot"], default="rlds", help="layout of --source" + D)
+    rt.add_argument("--split", default="train", help="RLDS split to read" + D)
+    rt.add_argument("--camera", default="observation.images.image", help="LeRobot camera key" + D)
     rt.set_defaults(func=rt1)
 
     lr = data.add_parser("lerobot", help="success prediction data from any LeRobot dataset")
@@ -32,25 +40,29 @@ def register(sub) -> None:
     lr.set_defaults(func=lerobot)
 
     im = data.add_parser("import", help="your own data from a CSV / JSON-lines manifest")
-    im.add_argument("--manifest", required=True)
-    im.add_argument("--out", required=True)
+    im.add_argument("--manifest", required=True,
+                    help="a .csv or .jsonl with columns instruction, before, after and optionally label, "
+                         "split, task, any other")
+    im.add_argument("--out", required=True, help=OUT_HELP)
     im.add_argument("--link", action="store_true", help="symlink images instead of copying")
-    im.add_argument("--split", default="test", help="split of rows without one")
+    im.add_argument("--split", default="test", help="split of rows without one" + D)
     im.set_defaults(func=manifest)
 
 
 def _recipe_args(q) -> None:  # the SP-RT-1 recipe (spom.data.recipe)
-    q.add_argument("--source", required=True)
-    q.add_argument("--out", required=True)
+    q.add_argument("--source", required=True, help="the source dataset's folder")
+    q.add_argument("--out", required=True, help=OUT_HELP)
     q.add_argument("--success-column", default=None,
-                   help="frame column (value at the last frame) or episode field giving success")
+                   help="frame column (value at the last frame) or episode field giving success "
+                        "(default: the first of next.success, success, is_success, next.reward, reward; RLDS: the reward)")
     q.add_argument("--cleansing", default=None, help="file listing source episodes whose negative label is wrong")
-    q.add_argument("--max-episodes", type=int, default=None)
-    q.add_argument("--max-positives", type=int, default=None)
+    q.add_argument("--max-episodes", type=int, default=None, help="at most this many episodes (default: all)")
+    q.add_argument("--max-positives", type=int, default=None,
+                   help="at most this many successes; negatives fill up to --max-episodes (default: all)")
     q.add_argument("--split-sizes", type=int, nargs=3, default=[11915, 1000, 1000],
-                   metavar=("TRAIN", "VALID", "TEST"), help="proportions, scaled to the total")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--frames", type=int, default=0, help="evenly spaced video frames per episode")
+                   metavar=("TRAIN", "VALID", "TEST"), help="proportions, scaled to the total" + D)
+    q.add_argument("--seed", type=int, default=0, help="seed of every choice: same seed, same files" + D)
+    q.add_argument("--frames", type=int, default=0, help="evenly spaced video frames per episode" + D)
 
 
 def _recipe_config(a):

@@ -11,9 +11,9 @@ from spom.errors import SpomError
 
 def register(sub) -> None:
     ev = sub.add_parser("eval", help="evaluate a checkpoint on a dataset split")
-    ev.add_argument("--checkpoint", required=True)
+    ev.add_argument("--checkpoint", required=True, help="checkpoint or run folder, or a Hugging Face repo id")
     dataset_args(ev)
-    ev.add_argument("--split", default="test")
+    ev.add_argument("--split", default="test", help="split to evaluate (default: %(default)s)")
     ev.add_argument("--report", required=True, help="JSON report path (PNGs are written next to it)")
     ev.add_argument("--no-labels", action="store_true", help="only predict; write p_success per episode")
     ev.add_argument("--video", action="store_true",

@@ -16,7 +16,7 @@ def register(sub) -> None:
     na.add_argument("--api-key-env", default=None,
                     help="environment variable holding the key (default OPENAI_API_KEY; GEMINI_API_KEY or GOOGLE_API_KEY)")
     na.add_argument("--split", nargs="+", default=None, help="splits to narrate (default: all)")
-    na.add_argument("--workers", type=int, default=4, help="parallel API calls (a local model uses one)")
+    na.add_argument("--workers", type=int, default=4, help="parallel API calls (a local model uses one) (default: %(default)s)")
     na.add_argument("--retry-failed", action="store_true", help="ask again for images whose narration failed before")
     runtime_args(na, precision=False)  # --device: where a local (hf:) narrator runs
     na.set_defaults(func=run)

@@ -20,27 +20,30 @@ ALIASES = {"epochs": "train.epochs", "attention": "decoder.attention", "backbone
 def register(sub) -> None:
     tr = sub.add_parser("train", help="train on cached frozen features (or fine-tune with --unfreeze)")
     dataset_args(tr)
-    tr.add_argument("--out", required=True)
+    tr.add_argument("--out", required=True,
+                    help="run folder: checkpoint/, seed<N>/, metrics.jsonl, train_report.json")
     preset_args(tr)
     runtime_args(tr)
     tr.add_argument("--log-to", nargs="+", default=[], choices=["tensorboard"],
                     help="also write every epoch's metrics there (RUN/metrics.jsonl is always written)")
-    tr.add_argument("--seeds", type=int, nargs="+", default=[0])
+    tr.add_argument("--seeds", type=int, nargs="+", default=[0],
+                    help="one model per seed; the best on validation is kept (default: %(default)s)")
     tr.add_argument("--slots", default=None, help="ablation: keep only these of sr,ar,nr (e.g. sr,ar)")
     tr.add_argument("--sr", default=None, help="ablation: the SR sources, e.g. clip-rn101:grid,vit-b16-in21k:cls")
     tr.add_argument("--unfreeze", nargs="*", default=None, metavar="BACKBONE",
                     help="fine-tune these image backbones end to end (none named: all); slow, no feature cache")
-    tr.add_argument("--epochs", type=int, default=None, help="= --set train.epochs=N")
+    tr.add_argument("--epochs", type=int, default=None, help="= --set train.epochs=N (default: the preset's)")
     tr.add_argument("--attention", choices=["cross", "self"], default=None,
-                    help="= --set decoder.attention=...; 'self' is the paper's ablation")
+                    help="= --set decoder.attention=...; 'self' is the paper's ablation (default: the preset's)")
     tr.add_argument("--backbone-lr", type=float, default=None,
-                    help="= --set train.backbone_lr=...; learning rate of unfrozen backbones")
+                    help="= --set train.backbone_lr=...; learning rate of unfrozen backbones (default: the preset's)")
     tr.set_defaults(func=run)
 
 
 def preset_args(q) -> None:
     q.add_argument("--preset", default="offline",
-                   help="a built-in preset (offline, paper, paper-offline, dinov2-small-siglip) or a .toml file")
+                   help="a built-in preset (offline, paper, paper-offline, dinov2-small-siglip) or a .toml file "
+                        "(default: %(default)s)")
     q.add_argument("--set", dest="settings", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="change one config field, e.g. --set decoder.d_model=256 --set train.lr=1e-4 (repeatable)")
 

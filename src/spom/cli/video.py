@@ -12,12 +12,13 @@ from spom.errors import SpomError
 def register(sub) -> None:
     v = sub.add_parser("video", help="P(success) over the frames of a folder or a video (with a success alarm)")
     v.add_argument("--checkpoint", required=True, help="checkpoint or run folder, or a Hugging Face repo id")
-    v.add_argument("--instruction", required=True)
+    v.add_argument("--instruction", required=True, help="what the robot was told to do")
     src = v.add_mutually_exclusive_group(required=True)
     src.add_argument("--frames", default=None, help="folder of frames (image files, sorted by name)")
     src.add_argument("--video", default=None, help="video file (mp4 ...; needs PyAV: pip install 'spom[robot]')")
     v.add_argument("--fps", type=float, default=None,
-                   help="video: keep at most N frames a second; folder: the rate the frames were taken at")
+                   help="video: keep at most N frames a second; folder: the rate the frames were taken at "
+                        "(default: every frame; folder frames untimed)")
     v.add_argument("--before", default=None, help="before image (default: the first frame)")
     v.add_argument("--confirm", type=int, default=None,
                    help="consecutive frames at or above the threshold for the alarm "
