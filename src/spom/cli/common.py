@@ -18,7 +18,8 @@ def dataset_args(q) -> None:
 def runtime_args(q, precision: bool = True) -> None:
     """Where and how the models of a command run: --device, --precision (spom.device) and
     --threads (main() gives torch that many threads, spom.threads, before the command runs)."""
-    q.add_argument("--device", default="auto", help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps (default: %(default)s)")
+    q.add_argument("--device", default="auto",
+                   help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps (default: %(default)s)")
     if precision:
         q.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
                        help="autocast of backbones and decoder (fp16 training uses loss scaling) "
@@ -59,7 +60,6 @@ def split_csv(value: str | None) -> list[str] | None:
 def at_least(name: str, value: int, low: int) -> None:
     if value < low:
         raise SpomError(f"{name}: must be at least {low} (got {value})")
-
 
 
 def refuse_overwriting_inputs(outputs: dict[str, list], inputs: list) -> None:

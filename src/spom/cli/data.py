@@ -53,8 +53,8 @@ def _recipe_args(q) -> None:  # the SP-RT-1 recipe (spom.data.recipe)
     q.add_argument("--source", required=True, help="the source dataset's folder")
     q.add_argument("--out", required=True, help=OUT_HELP)
     q.add_argument("--success-column", default=None,
-                   help="frame column (value at the last frame) or episode field giving success "
-                        "(default: the first of next.success, success, is_success, next.reward, reward; RLDS: the reward)")
+                   help="frame column (value at the last frame) or episode field giving success (default: "
+                        "the first of next.success, success, is_success, next.reward, reward; RLDS: the reward)")
     q.add_argument("--cleansing", default=None, help="file listing source episodes whose negative label is wrong")
     q.add_argument("--max-episodes", type=int, default=None, help="at most this many episodes (default: all)")
     q.add_argument("--max-positives", type=int, default=None,

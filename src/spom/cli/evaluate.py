@@ -38,7 +38,7 @@ def run(a) -> None:
     if a.confirm is not None:
         at_least("--confirm", a.confirm, 1)
     path = output_file("--report", a.report)
-    pngs = [path.with_name(f"{path.stem}_{kind}.png") for kind in ("confusion", "reliability")]  # write_report's
+    pngs = [path.with_name(f"{path.stem}_{kind}.png") for kind in ("confusion", "reliability")]  # as write_report
     refuse_overwriting_inputs({"--report": [path, *pngs]}, [a.data, *checkpoint_inputs(a.checkpoint)])
     pred = Predictor.load(a.checkpoint, a.device, a.precision, a.operating_point)
     ds = read_data(a)

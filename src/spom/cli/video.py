@@ -42,7 +42,8 @@ def run(a) -> None:
     if a.before is not None and not Path(a.before).is_file():
         raise SpomError(f"--before {a.before}: no such file")
     out = common.output_file("--out", a.out)
-    png = out.with_suffix(".png") if out.suffix.lower() != ".png" else out.with_name(out.stem + "_plot.png")  # save_video_result's
+    # the plot, named as save_video_result names it
+    png = out.with_suffix(".png") if out.suffix.lower() != ".png" else out.with_name(out.stem + "_plot.png")
     inputs = [a.frames or a.video, *([a.before] if a.before else []), *common.checkpoint_inputs(a.checkpoint)]
     common.refuse_overwriting_inputs({"--out": [out, png]}, inputs)
     frames = folder_frames(a.frames, a.fps) if a.frames is not None else video_frames(a.video, a.fps)
