@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import sys
+from pathlib import Path
 
 from spom.errors import SpomError
 
@@ -16,10 +18,12 @@ def dataset_args(q) -> None:
 def runtime_args(q, precision: bool = True) -> None:
     """Where and how the models of a command run: --device, --precision (spom.device) and
     --threads (main() gives torch that many threads, spom.threads, before the command runs)."""
-    q.add_argument("--device", default="auto", help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps")
+    q.add_argument("--device", default="auto",
+                   help="auto (CUDA, else MPS, else CPU), cpu, cuda, cuda:N or mps (default: %(default)s)")
     if precision:
         q.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"],
-                       help="autocast of backbones and decoder (fp16 training uses loss scaling)")
+                       help="autocast of backbones and decoder (fp16 training uses loss scaling) "
+                            "(default: %(default)s)")
     q.add_argument("--threads", type=int, default=None, metavar="N",
                    help="CPU threads for torch (default: the cores free now: CPU affinity and "
                         "cgroup quota, less the cores other processes keep busy)")
@@ -29,7 +33,8 @@ def operating_point_arg(q) -> None:
     q.add_argument("--operating-point", default="default", metavar="NAME",
                    help="how P(success) becomes a decision, chosen on the checkpoint's validation scores: "
                         "default (P >= 0.5), accuracy, precision:X (e.g. precision:0.95), recall:X, "
-                        "conformal:A (answers 'unsure' where neither label is certain at level A) or threshold:T")
+                        "conformal:A (answers 'unsure' where neither label is certain at level A) or threshold:T "
+                        "(default: %(default)s)")
 
 
 def read_data(a):
@@ -56,3 +61,34 @@ def at_least(name: str, value: int, low: int) -> None:
     if value < low:
         raise SpomError(f"{name}: must be at least {low} (got {value})")
 
+
+def refuse_overwriting_inputs(outputs: dict[str, list], inputs: list) -> None:
+    """Outputs never replace what a command reads. outputs: {flag: [its path, the files written
+    beside it]}; inputs: files, and folders (the dataset, the frames) nothing may be written
+    into. SpomError naming the flag, the output and the input, before anything is written.
+    Symlinks are followed."""
+    for flag, (given, *beside) in outputs.items():
+        for out in map(Path, [given, *beside]):
+            what = f"{flag} {given}" + ("" if out == Path(given) else f": its {out.name}")
+            real = Path(os.path.realpath(out))
+            for inp in map(Path, inputs):
+                where = Path(os.path.realpath(inp))
+                if real == where:
+                    raise SpomError(f"{what} would overwrite the input {inp}; write it elsewhere")
+                if where.is_dir() and where in real.parents:
+                    raise SpomError(f"{what} would be inside the input folder {inp}; write it elsewhere")
+
+
+def output_file(flag: str, path) -> Path:
+    p = Path(path)
+    if p.is_dir():
+        raise SpomError(f"{flag} {p}: is a folder; give a file name")
+    return p
+
+
+def checkpoint_inputs(checkpoint) -> list:
+    """The checkpoint folder that --checkpoint names, when it is a local one (for
+    refuse_overwriting_inputs); a Hub repo id lives in the Hub cache."""
+    from spom.model.pretrained import resolve
+
+    return [resolve(checkpoint)] if Path(checkpoint).exists() else []

@@ -10,7 +10,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from spom.cli.common import cache_dir, dataset_args, runtime_args, read_data, split_csv
+from spom.cli.common import cache_dir, dataset_args, read_data, refuse_overwriting_inputs, runtime_args, split_csv
 from spom.errors import SpomError
 
 # flag → the config field it sets (the same as --set field=value)
@@ -20,27 +20,30 @@ ALIASES = {"epochs": "train.epochs", "attention": "decoder.attention", "backbone
 def register(sub) -> None:
     tr = sub.add_parser("train", help="train on cached frozen features (or fine-tune with --unfreeze)")
     dataset_args(tr)
-    tr.add_argument("--out", required=True)
+    tr.add_argument("--out", required=True,
+                    help="run folder: checkpoint/, seed<N>/, metrics.jsonl, train_report.json")
     preset_args(tr)
     runtime_args(tr)
     tr.add_argument("--log-to", nargs="+", default=[], choices=["tensorboard"],
                     help="also write every epoch's metrics there (RUN/metrics.jsonl is always written)")
-    tr.add_argument("--seeds", type=int, nargs="+", default=[0])
+    tr.add_argument("--seeds", type=int, nargs="+", default=[0],
+                    help="one model per seed; the best on validation is kept (default: %(default)s)")
     tr.add_argument("--slots", default=None, help="ablation: keep only these of sr,ar,nr (e.g. sr,ar)")
     tr.add_argument("--sr", default=None, help="ablation: the SR sources, e.g. clip-rn101:grid,vit-b16-in21k:cls")
     tr.add_argument("--unfreeze", nargs="*", default=None, metavar="BACKBONE",
                     help="fine-tune these image backbones end to end (none named: all); slow, no feature cache")
-    tr.add_argument("--epochs", type=int, default=None, help="= --set train.epochs=N")
+    tr.add_argument("--epochs", type=int, default=None, help="= --set train.epochs=N (default: the preset's)")
     tr.add_argument("--attention", choices=["cross", "self"], default=None,
-                    help="= --set decoder.attention=...; 'self' is the paper's ablation")
+                    help="= --set decoder.attention=...; 'self' is the paper's ablation (default: the preset's)")
     tr.add_argument("--backbone-lr", type=float, default=None,
-                    help="= --set train.backbone_lr=...; learning rate of unfrozen backbones")
+                    help="= --set train.backbone_lr=...; learning rate of unfrozen backbones (default: the preset's)")
     tr.set_defaults(func=run)
 
 
 def preset_args(q) -> None:
     q.add_argument("--preset", default="offline",
-                   help="a built-in preset (offline, paper, paper-offline, dinov2-small-siglip) or a .toml file")
+                   help="a built-in preset (offline, paper, paper-offline, dinov2-small-siglip) or a .toml file "
+                        "(default: %(default)s)")
     q.add_argument("--set", dest="settings", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="change one config field, e.g. --set decoder.d_model=256 --set train.lr=1e-4 (repeatable)")
 
@@ -72,6 +75,9 @@ def run(a) -> None:
     from spom.experiment import train_run
     from spom.metrics import format_mean_std
 
+    if Path(a.out).exists() and not Path(a.out).is_dir():
+        raise SpomError(f"--out {a.out}: is a file; give a run folder")
+    refuse_overwriting_inputs({"--out": [a.out]}, [a.data])  # a run is never written into its dataset
     preset = chosen_preset(a)
     device = resolve_device(a.device)  # a missing device is an error before any work
     ds = read_data(a)
