@@ -283,7 +283,8 @@ def _subparser(*path):
 
 
 @pytest.mark.parametrize("path", [("data", "metaworld"), ("data", "rt1"), ("data", "lerobot"), ("data", "import"),
-                                  ("eval",), ("video",), ("train",), ("narrate",)], ids=" ".join)
+                                  ("eval",), ("video",), ("train",), ("narrate",), ("predict",), ("serve",),
+                                  ("demo",), ("push",)], ids=" ".join)
 def test_every_option_has_help_and_shows_its_default(path):
     p = _subparser(*path)
     p.format_help()  # every %(default)s formats

@@ -113,9 +113,12 @@ def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, 
         os.killpg(proc.pid, sig)
         proc.wait(timeout=30)
     assert len(json.loads((out / "info.json").read_text())) < 8, "build ended before the signal"
-    # What a kill in the middle of DatasetWriter.write leaves behind.
+    # What a kill in the middle of DatasetWriter.write leaves behind: the episode noted as
+    # pending, its temp folder or its half-made folder.
     (out / "train" / ".tmp-episode7").mkdir(parents=True, exist_ok=True)
     (out / "test" / "episode99").mkdir(parents=True, exist_ok=True)
+    with open(out / ".spom-pending", "a") as f:
+        f.write("train/episode7\ntest/episode99\n")
     build_metaworld(out, workers=1, **ARGS)
     assert files(out) == files(built)
 

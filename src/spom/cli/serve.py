@@ -12,18 +12,22 @@ from spom.errors import SpomError
 def register(sub) -> None:
     s = sub.add_parser("serve", help="serve a checkpoint over HTTP (needs pip install 'spom[serve]')")
     s.add_argument("--checkpoint", required=True, help="checkpoint or run folder, or a Hugging Face repo id")
-    s.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")
-    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--host", default="127.0.0.1", help="address to listen on (default: %(default)s, loopback only)")
+    s.add_argument("--port", type=int, default=8000, help="(default: %(default)s)")
     s.add_argument("--api-key-env", default=None, metavar="VAR",
                    help="environment variable holding the API key clients send as 'Authorization: Bearer KEY'")
-    s.add_argument("--max-streams", type=int, default=64, help="open streams at most")
-    s.add_argument("--stream-ttl", type=float, default=300.0, help="seconds after which an idle stream closes")
-    s.add_argument("--max-in-flight", type=int, default=64, help="requests in progress at once; past it 503")
-    s.add_argument("--max-body-mb", type=float, default=32.0)
-    s.add_argument("--max-pixels", type=int, default=25_000_000, help="per image")
+    s.add_argument("--max-streams", type=int, default=64, help="open streams at most (default: %(default)s)")
+    s.add_argument("--stream-ttl", type=float, default=300.0,
+                   help="seconds after which an idle stream closes (default: %(default)s)")
+    s.add_argument("--max-in-flight", type=int, default=64,
+                   help="requests in progress at once; past it 503 + Retry-After (default: %(default)s)")
+    s.add_argument("--max-body-mb", type=float, default=32.0, help="request body size limit (default: %(default)s)")
+    s.add_argument("--max-pixels", type=int, default=25_000_000,
+                   help="pixels per image, checked before decoding (default: %(default)s)")
     s.add_argument("--batch-wait-ms", type=float, default=0.0,
-                   help="how long a forward waits for more concurrent requests (default 0: it takes the ones queued while the last forward ran)")
-    s.add_argument("--max-batch", type=int, default=16, help="pairs in one forward")
+                   help="how long a forward waits for more concurrent requests (default: %(default)s: it takes the ones "
+                        "queued while the last forward ran)")
+    s.add_argument("--max-batch", type=int, default=16, help="pairs in one forward (default: %(default)s)")
     operating_point_arg(s)
     runtime_args(s)
     s.set_defaults(func=run)

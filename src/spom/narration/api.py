@@ -21,6 +21,9 @@ def _image_payload(image) -> tuple[str, bytes]:
         suffix = Path(image).suffix.lower()
         mime = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png"}.get(suffix)
         if mime:
+            from spom.data.images import check_image_file
+
+            check_image_file(Path(image))  # a regular file under the size cap: never /dev/zero or a FIFO
             try:
                 return mime, Path(image).read_bytes()
             except OSError as e:

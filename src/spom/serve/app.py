@@ -121,6 +121,8 @@ class _Guard:
         try:
             refusal = self._refusal(scope, endpoint)
             if refusal is not None:
+                if refusal.status_code == 413:
+                    await _drain(receive, 4 * self.config.max_body_bytes)
                 return await refusal(scope, receive, send_status)
             counted = scope["method"] == "POST"
             if counted:
@@ -157,6 +159,19 @@ class _Guard:
             return _error(503, f"busy: {self.config.max_in_flight} requests in progress; retry shortly", None,
                           {"Retry-After": "1"})
         return None
+
+
+async def _drain(receive, limit: int) -> None:
+    """Read and drop a refused body (up to `limit` bytes), so the client, still sending it, gets
+    the 413 instead of a broken pipe."""
+    seen = 0
+    while seen <= limit:
+        message = await receive()
+        if message["type"] != "http.request":
+            return
+        seen += len(message.get("body", b""))
+        if not message.get("more_body"):
+            return
 
 
 def create_app(predictor, config: ServeConfig | None = None, model_name: str = "spom") -> FastAPI:
