@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
 from pathlib import Path
+
+from spom.errors import SpomError
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
@@ -23,7 +26,27 @@ def atomic_write_bytes(path, data: bytes) -> None:
 
 
 def atomic_write_json(path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, ensure_ascii=False) + "\n").encode())
+    """Strict JSON: NaN and infinity are not JSON (other readers refuse them), so never written."""
+    try:
+        text = json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=False)
+    except ValueError:
+        where = _nonfinite(obj)
+        if where is None:
+            raise
+        raise SpomError(f"{path}: not written, it would hold a non-finite number at {where or 'the top'}") from None
+    atomic_write_bytes(path, (text + "\n").encode())
+
+
+def _nonfinite(obj, at: str = "") -> str | None:
+    """Where in obj a NaN or infinity is ("metrics.auroc", "history[3].loss"), or None."""
+    if isinstance(obj, float):
+        return None if math.isfinite(obj) else at
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    for k, v in items:
+        found = _nonfinite(v, f"{at}[{k}]" if isinstance(k, int) else f"{at}.{k}" if at else str(k))
+        if found is not None:
+            return found
+    return None
 
 
 def replace_dir(tmp, final) -> None:

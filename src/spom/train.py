@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from spom.device import autocast, resolve_device
-from spom.errors import require
+from spom.errors import SpomError, require
 from spom.model.repformer import DecoderConfig, LambdaRepformer
 from spom.representation.assemble import FeatureTable
 from spom.representation.pool import BackbonePool
@@ -199,6 +199,9 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
             scaler.step(opt)
             scaler.update()
             total += loss.item() * len(idx)
+        if not math.isfinite(total):  # the weights are NaN from here on: nothing left to select
+            raise SpomError(f"{desc}: training diverged (loss {total / len(train)} in epoch {epoch}); "
+                            f"lower train.lr (now {cfg.lr})")
         val_logits = predict_logits(model, valid, precision=precision)
         val_acc = float((val_logits.argmax(1) == valid.labels).float().mean())
         history.append({"epoch": epoch, "loss": total / len(train), "valid_accuracy": val_acc})

@@ -14,6 +14,7 @@ loads: its layout is read from the shapes it recorded, in their order.
 from __future__ import annotations
 
 import json
+import math
 import re
 import shutil
 import tempfile
@@ -23,7 +24,7 @@ import torch.nn as nn
 from safetensors.torch import load_file, save_file
 
 from spom.atomic import atomic_write_json, replace_dir
-from spom.errors import SpomError
+from spom.errors import SpomError, require
 from spom.representation.config import RepresentationConfig
 from spom.representation.layout import TokenLayout
 from spom.version import __version__
@@ -122,7 +123,52 @@ def read_config(folder: Path) -> dict:
         raise SpomError(f"{path}: checkpoint format version {config.get('format_version')} "
                         f"(written by spom {config.get('spom_version')}); this spom "
                         f"{__version__} reads versions {', '.join(map(str, READABLE))}")
+    try:
+        check_calibration(config)
+    except SpomError as e:
+        raise SpomError(f"{path}: {e}") from None
     return config
+
+
+def check_calibration(config: dict) -> None:
+    """The numbers a prediction is made from, checked once at load: a temperature of 0 would give
+    NaN, a negative one invert every probability, a threshold of 5 never say success."""
+    t = config.get("temperature", 1.0)
+    require(_finite(t) and t > 0, "temperature", "must be a finite number above 0", t)
+    if "threshold" in config:  # format 1
+        require(_probability(config["threshold"]), "threshold", "must be a number in [0, 1]", config["threshold"])
+    confirm = config.get("stream_confirm")
+    require(confirm is None or (isinstance(confirm, int) and not isinstance(confirm, bool) and confirm >= 1),
+            "stream_confirm", "must be an integer of at least 1", confirm)
+    points = config.get("operating_points", {})
+    require(isinstance(points, dict), "operating_points", "must be a table of operating points", points)
+    for name, pt in points.items():
+        require(isinstance(pt, dict), f"operating_points.{name}", "must be a table", pt)
+        if "unavailable" in pt:
+            continue
+        for key in ("threshold", "failure_at_most", "target"):
+            if key == "threshold" or pt.get(key) is not None:
+                require(_probability(pt.get(key)), f"operating_points.{name}.{key}", "must be a number in [0, 1]",
+                        pt.get(key))
+    v = config.get("validation")
+    if v is None:  # made before spom 0.3
+        return
+    require(isinstance(v, dict) and isinstance(v.get("p_success"), list) and isinstance(v.get("label"), list),
+            "validation", "must hold the lists 'p_success' and 'label'", v)
+    for p in v["p_success"]:
+        require(_probability(p), "validation.p_success", "must hold numbers in [0, 1]", p)
+    for y in v["label"]:
+        require(isinstance(y, bool), "validation.label", "must hold true / false", y)
+    require(len(v["p_success"]) == len(v["label"]), "validation",
+            f"must hold as many labels as scores ({len(v['p_success'])})", len(v["label"]))
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _probability(x) -> bool:
+    return _finite(x) and 0.0 <= x <= 1.0
 
 
 def resolve(path) -> Path:
