@@ -107,3 +107,103 @@ def test_training_that_diverges_says_so(synthetic_dataset, tmp_path):
         train_run(read_dataset(synthetic_dataset), tmp_path / "run", preset, cache_dir=tmp_path / "cache",
                   progress=False)
     assert "\n" not in str(e.value)
+
+
+# ---- 2. a crash in the middle of a write --------------------------------------------------------
+
+def _folder(path, text):
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(text)
+    return path
+
+
+def test_a_kill_while_a_folder_is_replaced_keeps_the_old_one_and_the_next_call_cleans_up(tmp_path):
+    import subprocess
+    import sys
+
+    from spom.atomic import replace_dir
+    from spom.model.pretrained import resolve
+
+    final = _folder(tmp_path / "checkpoint", "old")
+    new = _folder(tmp_path / ".checkpoint.new", "new")
+    # Killed (no handler runs) just before the new folder is renamed into place.
+    code = ("import os\n"
+            "from spom.atomic import replace_dir\n"
+            "real = os.rename\n"
+            "def rename(src, dst, **kw):\n"
+            f"    if os.fspath(src) == {str(new)!r}:\n"
+            "        os._exit(9)\n"
+            "    return real(src, dst, **kw)\n"
+            "os.rename = rename\n"
+            f"replace_dir({str(new)!r}, {str(final)!r})\n")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 9
+    kept = [p for p in tmp_path.iterdir() if (p / "config.json").is_file() and (p / "config.json").read_text() == "old"]
+    assert kept, "the old folder was deleted before the new one was in place"
+    assert not final.exists()
+    with pytest.raises(SpomError, match="checkpoint not found"):  # what is left aside is not the checkpoint
+        resolve(final)
+    replace_dir(_folder(tmp_path / ".checkpoint.again", "again"), final)
+    assert (final / "config.json").read_text() == "again"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".checkpoint.new", "checkpoint"]
+
+
+def test_a_failed_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from spom.atomic import replace_dir
+
+    final = _folder(tmp_path / "checkpoint", "old")
+    new = _folder(tmp_path / ".checkpoint.new", "new")
+    real = os.rename
+
+    def rename(src, dst, **kw):
+        if os.fspath(src) == str(new):
+            raise OSError(errno.EXDEV, "Invalid cross-device link")
+        return real(src, dst, **kw)
+
+    monkeypatch.setattr(os, "rename", rename)
+    with pytest.raises(OSError):
+        replace_dir(new, final)
+    assert (final / "config.json").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".checkpoint.new", "checkpoint"]
+
+
+def _disk_events(monkeypatch):
+    """fsync and rename calls, in order: ("fsync", "file" | "folder"), ("rename",)."""
+    import os
+    import stat
+
+    events = []
+    real_fsync, real_rename, real_replace = os.fsync, os.rename, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", "folder" if stat.S_ISDIR(os.fstat(fd).st_mode) else "file"))
+        real_fsync(fd)
+
+    def rename(real):
+        def wrapped(src, dst, **kw):
+            events.append(("rename",))
+            return real(src, dst, **kw)
+        return wrapped
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "rename", rename(real_rename))
+    monkeypatch.setattr(os, "replace", rename(real_replace))
+    return events
+
+
+def test_atomic_writes_are_on_disk_before_the_rename_and_the_rename_after(tmp_path, monkeypatch):
+    from spom.atomic import atomic_write_bytes, replace_dir
+
+    events = _disk_events(monkeypatch)
+    atomic_write_bytes(tmp_path / "a.json", b"{}")
+    assert events == [("fsync", "file"), ("rename",), ("fsync", "folder")]
+    events.clear()
+    new = _folder(tmp_path / ".ck.new", "new")
+    (new / "sub").mkdir()
+    (new / "sub" / "w").write_bytes(b"w")
+    replace_dir(new, tmp_path / "ck")
+    renamed = events.index(("rename",))
+    assert events[:renamed].count(("fsync", "file")) == 2 and ("fsync", "folder") in events[:renamed]
+    assert events[renamed + 1:] == [("fsync", "folder")]

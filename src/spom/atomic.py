@@ -1,7 +1,12 @@
-"""Atomic file writes: temp file in the same folder, then rename. Readers never see half a file."""
+"""Atomic file writes: temp file in the same folder, then rename. Readers never see half a file.
+
+Durable too: the file is fsynced before the rename and its folder after, so a power cut leaves
+the old file or the new one, never an empty one in its place.
+"""
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -19,10 +24,13 @@ def atomic_write_bytes(path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    _fsync(path.parent)
 
 
 def atomic_write_json(path, obj) -> None:
@@ -50,11 +58,45 @@ def _nonfinite(obj, at: str = "") -> str | None:
 
 
 def replace_dir(tmp, final) -> None:
-    """Put a finished folder, written under a temp name beside it, in place of `final`."""
-    final = Path(final)
-    if final.exists():
-        shutil.rmtree(final)
-    Path(tmp).rename(final)
+    """Put a finished folder, written under a temp name beside it, in place of `final`. The old
+    one is renamed aside (`.NAME.old`) and deleted last, so at every moment one of them is whole
+    on disk; a folder left aside by a crash is never read as `final`, and the next call here
+    deletes it."""
+    tmp, final = Path(tmp), Path(final)
+    for folder, _, names in os.walk(tmp):  # its files on disk before the rename can be
+        for name in names:
+            if not os.path.islink(Path(folder) / name):  # a linked image is the source's file
+                _fsync(Path(folder) / name)
+        _fsync(folder)
+    aside = final.with_name(f".{final.name}.old")
+    if aside.exists():
+        shutil.rmtree(aside)
+    had_old = final.exists()
+    if had_old:
+        final.rename(aside)
+    try:
+        tmp.rename(final)
+    except BaseException:
+        if had_old:
+            aside.rename(final)
+        raise
+    _fsync(final.parent)
+    if had_old:
+        shutil.rmtree(aside)
+
+
+def _fsync(path) -> None:
+    """A file's data, or a folder's entries (a rename), on disk."""
+    if os.name != "posix" and Path(path).is_dir():  # Windows cannot open a folder
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError as e:
+        if e.errno not in (errno.EINVAL, errno.ENOTSUP):  # a file system without fsync of folders
+            raise
+    finally:
+        os.close(fd)
 
 
 def copy_dir(src, dst) -> None:
