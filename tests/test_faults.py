@@ -13,6 +13,12 @@ from conftest import run
 from spom.errors import SpomError
 
 
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One feature cache for the training runs here: features are computed once."""
+    return tmp_path_factory.mktemp("faults-cache")
+
+
 # ---- 1. a checkpoint's numbers -----------------------------------------------------------------
 
 def _bad_checkpoint(trained_run, tmp_path, edit):
@@ -94,7 +100,7 @@ def test_json_is_never_written_with_nan(tmp_path):
     assert not path.exists() and list(tmp_path.iterdir()) == []
 
 
-def test_training_that_diverges_says_so(synthetic_dataset, tmp_path):
+def test_training_that_diverges_says_so(synthetic_dataset, tmp_path, cache):
     import dataclasses
 
     from conftest import tiny_preset
@@ -104,8 +110,7 @@ def test_training_that_diverges_says_so(synthetic_dataset, tmp_path):
     preset = tiny_preset(2)
     preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, lr=1e30))
     with pytest.raises(SpomError, match=r"training diverged .* lower train.lr") as e:
-        train_run(read_dataset(synthetic_dataset), tmp_path / "run", preset, cache_dir=tmp_path / "cache",
-                  progress=False)
+        train_run(read_dataset(synthetic_dataset), tmp_path / "run", preset, cache_dir=cache, progress=False)
     assert "\n" not in str(e.value)
 
 
@@ -207,3 +212,122 @@ def test_atomic_writes_are_on_disk_before_the_rename_and_the_rename_after(tmp_pa
     renamed = events.index(("rename",))
     assert events[:renamed].count(("fsync", "file")) == 2 and ("fsync", "folder") in events[:renamed]
     assert events[renamed + 1:] == [("fsync", "folder")]
+
+
+# ---- 3. a full disk ------------------------------------------------------------------------------
+
+def _full_disk_at(monkeypatch, bigger_than: int = 0):
+    """fsync fails as on a full disk (delayed allocation reports it there) for files larger
+    than `bigger_than` bytes."""
+    import errno
+    import os
+    import stat
+
+    real = os.fsync
+
+    def fsync(fd):
+        st = os.fstat(fd)
+        if stat.S_ISREG(st.st_mode) and st.st_size > bigger_than:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+def _leftovers(root):
+    return sorted(str(p.relative_to(root)) for p in root.rglob(".*"))
+
+
+def test_a_full_disk_is_one_line_naming_the_file_and_the_old_file_stays(tmp_path, monkeypatch):
+    from spom.atomic import atomic_write_json
+
+    path = tmp_path / "report.json"
+    atomic_write_json(path, {"old": True})
+    _full_disk_at(monkeypatch)
+    with pytest.raises(SpomError, match=f"no space left on device writing {path}$"):
+        atomic_write_json(path, {"new": True})
+    assert json.loads(path.read_text()) == {"old": True} and _leftovers(tmp_path) == []
+
+
+def test_train_on_a_full_disk_says_so_and_leaves_no_temp_folders(synthetic_dataset, trained_run, tmp_path, cache,
+                                                                  monkeypatch, capsys):
+    from conftest import preset_file, tiny_preset
+
+    out = tmp_path / "run"
+    old = out / "seed0" / "checkpoint"
+    shutil.copytree(trained_run / "checkpoint", old)  # an earlier run's, in the same folder
+    before = (old / "model.safetensors").read_bytes()
+    _full_disk_at(monkeypatch, bigger_than=100_000)  # the weights do not fit
+    code, _, err = run(capsys, "train", "--data", synthetic_dataset, "--out", out, "--cache", cache,
+                       "--preset", preset_file(tmp_path, tiny_preset(1)), "--device", "cpu")
+    assert code == 2 and err.strip() == f"spom: error: no space left on device writing {old}"
+    assert (old / "model.safetensors").read_bytes() == before
+    assert _leftovers(out) == []
+
+
+def test_copy_dir_on_a_full_disk_leaves_no_temp_folder(trained_run, tmp_path, monkeypatch):
+    from spom.atomic import copy_dir
+
+    _full_disk_at(monkeypatch, bigger_than=100_000)
+    with pytest.raises(SpomError, match=f"no space left on device writing {tmp_path / 'checkpoint'}$"):
+        copy_dir(trained_run / "checkpoint", tmp_path / "checkpoint")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_epoch_log_on_a_full_disk_is_one_line(synthetic_dataset, tmp_path, cache, monkeypatch):
+    import errno
+
+    from conftest import tiny_preset
+    from spom import runlog
+    from spom.data.layout import read_dataset
+    from spom.experiment import train_run
+
+    def writer(self, model, seed):
+        def write(record):
+            raise OSError(errno.EDQUOT, "Disk quota exceeded")
+        return write
+
+    monkeypatch.setattr(runlog.EpochLog, "writer", writer)
+    with pytest.raises(SpomError, match=f"disk quota exceeded writing {tmp_path / 'run' / 'metrics.jsonl'}$"):
+        train_run(read_dataset(synthetic_dataset), tmp_path / "run", tiny_preset(1), cache_dir=cache, progress=False)
+
+
+def _tmpfs_shell():
+    """A command prefix that runs a shell in its own mount namespace (unprivileged: a user
+    namespace too), where a small tmpfs can be mounted; None where the system allows neither."""
+    import subprocess
+
+    for prefix in (["unshare", "-rm"], ["unshare", "-m"]):
+        try:
+            probe = subprocess.run(prefix + ["sh", "-c", "mount -t tmpfs -o size=16k tmpfs /mnt"],
+                                   capture_output=True, timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        if probe.returncode == 0:
+            return prefix
+    return None
+
+
+def test_train_onto_a_really_full_tmpfs(synthetic_dataset, tmp_path, cache):
+    """The same as above on a real full file system: errors raised by the OS where they are."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import preset_file, tiny_preset
+
+    prefix = _tmpfs_shell()
+    if prefix is None:
+        pytest.skip("no mount namespace here to mount a small tmpfs in")
+    out = tmp_path / "full"
+    out.mkdir()
+    cmd = [sys.executable, "-m", "spom.cli", "train", "--data", str(synthetic_dataset), "--out", str(out / "run"),
+           "--cache", str(cache), "--preset", preset_file(tmp_path, tiny_preset(1)), "--device", "cpu"]
+    # the temp files and folders left on the tmpfs are listed before it goes with the namespace
+    script = f'mount -t tmpfs -o size=128k tmpfs "{out}" || exit 99; "$@"; rc=$?; echo LEFT:; find "{out}" -name ".*"; exit $rc'
+    got = subprocess.run(prefix + ["sh", "-c", script, "sh", *cmd], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "SPOM_THREADS": "1"})
+    assert got.returncode == 2, got.stderr[-2000:]
+    assert got.stderr.strip().splitlines() == \
+        [f"spom: error: no space left on device writing {out / 'run' / 'seed0' / 'checkpoint'}"]
+    assert got.stdout.split("LEFT:")[-1].strip() == ""

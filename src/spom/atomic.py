@@ -1,7 +1,8 @@
 """Atomic file writes: temp file in the same folder, then rename. Readers never see half a file.
 
 Durable too: the file is fsynced before the rename and its folder after, so a power cut leaves
-the old file or the new one, never an empty one in its place.
+the old file or the new one, never an empty one in its place. A full, over-quota or read-only
+disk is a one-line SpomError naming what was being written, and no temp file stays behind.
 """
 
 from __future__ import annotations
@@ -12,37 +13,62 @@ import math
 import os
 import shutil
 import tempfile
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 from spom.errors import SpomError
 
 
+# What the user is told for the disk errors they can fix (free space, a quota, a writable folder).
+_DISK_ERRORS = {getattr(errno, name): text for name, text in (
+    ("ENOSPC", "no space left on device"), ("EDQUOT", "disk quota exceeded"), ("EROFS", "read-only file system"),
+    ("EFBIG", "file too large for this file system"), ("EACCES", "permission denied")) if hasattr(errno, name)}
+
+
+@contextmanager
+def writing(path):
+    """Around the writes of `path`: a disk error (full, over quota, read-only, not writable)
+    becomes a one-line SpomError "no space left on device writing PATH"."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno not in _DISK_ERRORS:
+            raise
+        raise SpomError(f"{_DISK_ERRORS[e.errno]} writing {path}") from None
+
+
 def atomic_write_bytes(path, data: bytes) -> None:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync(path.parent)
+    with writing(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with suppress(OSError):
+                os.unlink(tmp)
+            raise
+        _fsync(path.parent)
 
 
 def atomic_write_json(path, obj) -> None:
-    """Strict JSON: NaN and infinity are not JSON (other readers refuse them), so never written."""
+    atomic_write_bytes(path, json_text(obj, path).encode())
+
+
+def json_text(obj, path) -> str:
+    """obj as strict JSON: NaN and infinity are not JSON (other readers refuse them), so a
+    SpomError naming `path` and where the number is, before anything is written."""
     try:
-        text = json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=False)
+        return json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
     except ValueError:
         where = _nonfinite(obj)
         if where is None:
             raise
         raise SpomError(f"{path}: not written, it would hold a non-finite number at {where or 'the top'}") from None
-    atomic_write_bytes(path, (text + "\n").encode())
 
 
 def _nonfinite(obj, at: str = "") -> str | None:
@@ -63,26 +89,27 @@ def replace_dir(tmp, final) -> None:
     on disk; a folder left aside by a crash is never read as `final`, and the next call here
     deletes it."""
     tmp, final = Path(tmp), Path(final)
-    for folder, _, names in os.walk(tmp):  # its files on disk before the rename can be
-        for name in names:
-            if not os.path.islink(Path(folder) / name):  # a linked image is the source's file
-                _fsync(Path(folder) / name)
-        _fsync(folder)
-    aside = final.with_name(f".{final.name}.old")
-    if aside.exists():
-        shutil.rmtree(aside)
-    had_old = final.exists()
-    if had_old:
-        final.rename(aside)
-    try:
-        tmp.rename(final)
-    except BaseException:
+    with writing(final):
+        for folder, _, names in os.walk(tmp):  # its files on disk before the rename can be
+            for name in names:
+                if not os.path.islink(Path(folder) / name):  # a linked image is the source's file
+                    _fsync(Path(folder) / name)
+            _fsync(folder)
+        aside = final.with_name(f".{final.name}.old")
+        if aside.exists():
+            shutil.rmtree(aside)
+        had_old = final.exists()
         if had_old:
-            aside.rename(final)
-        raise
-    _fsync(final.parent)
-    if had_old:
-        shutil.rmtree(aside)
+            final.rename(aside)
+        try:
+            tmp.rename(final)
+        except BaseException:
+            if had_old:
+                aside.rename(final)
+            raise
+        _fsync(final.parent)
+        if had_old:
+            shutil.rmtree(aside)
 
 
 def _fsync(path) -> None:
@@ -103,7 +130,17 @@ def copy_dir(src, dst) -> None:
     """Copy a folder into place whole: copied beside `dst` under a temp name, then renamed."""
     dst = Path(dst)
     tmp = dst.with_name(f".{dst.name}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    shutil.copytree(src, tmp)
-    replace_dir(tmp, dst)
+    try:
+        with writing(dst):
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            # not shutil.copytree: it gathers errors into one without an errno (a full disk unnamed)
+            for folder, _, names in os.walk(src):
+                here = tmp / Path(folder).relative_to(src)
+                here.mkdir()
+                for name in names:
+                    shutil.copy2(Path(folder) / name, here / name)
+            replace_dir(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spom.atomic import atomic_write_json, copy_dir
+from spom.atomic import atomic_write_json, copy_dir, writing
 from spom.device import describe
 from spom.data.layout import Dataset, fingerprint
 from spom.errors import SpomError
@@ -82,7 +82,8 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
     summary = {"preset": preset.name, "representations": preset.representation.used(preset.train.unfreeze),
                "device": describe(pool.device, precision), "seeds": list(seeds), "models": {}}
-    epochs = EpochLog(out, log_to)
+    with writing(out / "metrics.jsonl"):
+        epochs = EpochLog(out, log_to)
     try:
         test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
         for variant in variants:
@@ -94,7 +95,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                 tcfg = dataclasses.replace(preset.train, seed=seed)
                 model, hist = fit(decoder, tcfg, tables["train"], tables["valid"], train_tasks, progress,
                                   desc=f"{VARIANT_NAMES[variant]} seed {seed}", pool=pool, device=pool.device,
-                                  precision=precision, on_epoch=epochs.writer(variant, seed))
+                                  precision=precision, on_epoch=_logged(epochs, variant, seed))
                 run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
                        "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
                 valid = validation_scores(model, tables["valid"], hist["temperature"], precision)
@@ -133,6 +134,16 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
         summary["comparisons"] = paired_comparisons(test_probs, [e.label for e in test_eps], variants, seeds)
     atomic_write_json(out / "train_report.json", summary)
     return summary
+
+
+def _logged(epochs: EpochLog, variant: str, seed: int):
+    """The epoch log's writer of one model; a full disk under it is one line naming the log."""
+    write = epochs.writer(variant, seed)
+
+    def on_epoch(record: dict) -> None:
+        with writing(epochs.path):
+            write(record)
+    return on_epoch
 
 
 def validation_scores(model, table, temperature: float, precision: str) -> dict:

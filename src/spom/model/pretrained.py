@@ -21,9 +21,9 @@ import tempfile
 from pathlib import Path
 
 import torch.nn as nn
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
-from spom.atomic import atomic_write_json, replace_dir
+from spom.atomic import json_text, replace_dir, writing
 from spom.errors import SpomError, require
 from spom.representation.config import RepresentationConfig
 from spom.representation.layout import TokenLayout
@@ -46,17 +46,26 @@ class PretrainedModel(nn.Module):
         """Write the checkpoint folder atomically (temp folder, then rename). preset: the
         Preset's dict; meta: backbones, dataset, temperature, threshold, metrics, history."""
         folder = Path(folder)
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
         rep = RepresentationConfig(**preset["representation"])
         config = {"format": FORMAT, "format_version": FORMAT_VERSION, "spom_version": __version__,
                   "preset": preset, "layout": self.layout.to_dict(),
                   "representations": rep.used(self.layout.fine_tuned), **meta}
-        # on the CPU: a checkpoint loads on any device
-        save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, str(tmp / "model.safetensors"))
-        atomic_write_json(tmp / "config.json", config)
-        (tmp / "README.md").write_text(model_card(config), encoding="utf-8")
-        replace_dir(tmp, folder)
+        text = json_text(config, folder / "config.json")
+        # on the CPU: a checkpoint loads on any device; as bytes, so a full disk is an OSError
+        weights = save({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()})
+        tmp = None
+        try:
+            with writing(folder):
+                folder.parent.mkdir(parents=True, exist_ok=True)
+                tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+                (tmp / "model.safetensors").write_bytes(weights)
+                (tmp / "config.json").write_text(text, encoding="utf-8")
+                (tmp / "README.md").write_text(model_card(config), encoding="utf-8")
+                replace_dir(tmp, folder)
+        except BaseException:
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise
         self.config = config
         return folder
 
