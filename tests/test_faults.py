@@ -331,3 +331,167 @@ def test_train_onto_a_really_full_tmpfs(synthetic_dataset, tmp_path, cache):
     assert got.stderr.strip().splitlines() == \
         [f"spom: error: no space left on device writing {out / 'run' / 'seed0' / 'checkpoint'}"]
     assert got.stdout.split("LEFT:")[-1].strip() == ""
+
+
+# ---- 4. the cache is an optimisation -------------------------------------------------------------
+
+def _images(folder, n):
+    import numpy as np
+    from PIL import Image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(1)
+    paths = []
+    for i in range(n):
+        paths.append(folder / f"{i}.png")
+        Image.fromarray(rng.integers(0, 255, (40 + i, 50, 3), dtype=np.uint8)).save(paths[-1])
+    return paths
+
+
+@pytest.fixture(scope="module")
+def effnet():
+    from spom.backbones import create_backbone
+
+    return create_backbone("efficientnet-lite0")
+
+
+@pytest.mark.parametrize("damage", ["shape", "names", "folder"])
+def test_a_cache_entry_not_of_the_backbones_outputs_is_recomputed(tmp_path, effnet, damage):
+    import numpy as np
+
+    from spom.features.cache import FeatureCache, image_key
+    from spom.features.extract import encode_cached
+
+    paths = _images(tmp_path / "img", 2)
+    ref = encode_cached(effnet, paths, FeatureCache(tmp_path / "cache"), progress=False)
+    cache = FeatureCache(tmp_path / "cache")
+    key = image_key(paths[0])
+    if damage == "shape":  # a valid entry, with another backbone's widths
+        cache.put(effnet.id, key, {"pooled": np.zeros((1, 512), np.float16), "grid": ref[0]["grid"]})
+    elif damage == "names":
+        cache.put(effnet.id, key, {"pooled": ref[0]["pooled"], "features": ref[0]["grid"]})
+    else:
+        entry = cache._path(effnet.id, key)
+        entry.unlink()
+        (entry / "x").mkdir(parents=True)
+    again = encode_cached(effnet, paths, cache, progress=False)
+    assert cache.stats == {"hits": 1, "misses": 0, "corrupt": 1}
+    for a, b in zip(ref, again):
+        assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    third = FeatureCache(tmp_path / "cache")  # the entry was overwritten with the right one
+    encode_cached(effnet, paths, third, progress=False)
+    assert third.stats == {"hits": 2, "misses": 0, "corrupt": 0}
+
+
+def _unwritable_below(monkeypatch, root, err):
+    """Creating any file below `root` fails with errno `err` (a full or read-only cache)."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    real = tempfile.mkstemp
+
+    def mkstemp(*args, dir=None, **kw):
+        if dir is not None and Path(root) in (Path(dir), *Path(dir).parents):
+            raise OSError(err, os.strerror(err))
+        return real(*args, dir=dir, **kw)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+
+
+@pytest.mark.parametrize("err", ["ENOSPC", "EROFS"])
+def test_eval_goes_on_when_the_cache_cannot_be_written(trained_run, synthetic_dataset, tmp_path, monkeypatch, capsys,
+                                                       err):
+    import errno
+
+    cache, report = tmp_path / "cache", tmp_path / "report.json"
+    _unwritable_below(monkeypatch, cache, getattr(errno, err))
+    code, out, _ = run(capsys, "eval", "--checkpoint", trained_run, "--data", synthetic_dataset, "--cache", cache,
+                       "--report", report, "--device", "cpu")
+    assert code == 0 and json.loads(report.read_text())["n"] == 8
+    warnings = [line for line in out.splitlines() if "cache" in line and "warning" in line]
+    assert len(warnings) == 1 and str(cache) in warnings[0], out  # once per run, naming the cache
+
+
+def test_eval_with_a_read_only_cache_on_a_real_read_only_mount(trained_run, synthetic_dataset, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    prefix = _tmpfs_shell()
+    if prefix is None:
+        pytest.skip("no mount namespace here to mount a read-only tmpfs in")
+    cache, report = tmp_path / "cache", tmp_path / "report.json"
+    cache.mkdir()
+    cmd = [sys.executable, "-m", "spom.cli", "eval", "--checkpoint", str(trained_run), "--data",
+           str(synthetic_dataset), "--cache", str(cache), "--report", str(report), "--device", "cpu"]
+    got = subprocess.run(prefix + ["sh", "-c", f'mount -t tmpfs -o ro tmpfs "{cache}" || exit 99; exec "$@"', "sh",
+                                   *cmd], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "SPOM_THREADS": "1"})
+    assert got.returncode == 0, got.stderr[-2000:]
+    assert json.loads(report.read_text())["n"] == 8
+    assert sum("read-only file system" in line for line in got.stdout.splitlines()) == 1
+
+
+def test_eval_onto_a_full_disk_is_one_line(trained_run, synthetic_dataset, tmp_path, cache, monkeypatch, capsys):
+    report = tmp_path / "out" / "report.json"
+    _full_disk_at(monkeypatch)
+    code, _, err = run(capsys, "eval", "--checkpoint", trained_run, "--data", synthetic_dataset, "--cache", cache,
+                       "--report", report, "--device", "cpu")
+    assert code == 2 and err.strip() == f"spom: error: no space left on device writing {report}"
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+
+
+class _Echo:
+    """A narrator that answers at once, counting its calls."""
+
+    id = "echo"
+    concurrent = False
+
+    def __init__(self):
+        self.calls = 0
+
+    def check(self):
+        pass
+
+    def describe(self, image, prompt):
+        self.calls += 1
+        return "in the image, the drawer is open."
+
+
+def test_a_narrative_cache_entry_that_is_a_folder_is_asked_again(tmp_path):
+    from spom.narration.cache import NarrativeCache, narrate_images
+
+    images = _images(tmp_path / "img", 2)
+    cache = NarrativeCache(tmp_path / "narratives")
+    narrate_images(_Echo(), images, ["open the drawer"] * 2, cache, progress=False)
+    entry = sorted((tmp_path / "narratives").rglob("*.json"))[0]
+    entry.unlink()
+    (entry / "x").mkdir(parents=True)
+    echo = _Echo()
+    done = narrate_images(echo, images, ["open the drawer"] * 2, cache, progress=False)
+    assert echo.calls == 1 and done.counts == {"narrated": 1, "cached": 1, "failed": 0}
+    assert entry.is_file()
+
+
+def test_narration_goes_on_when_its_cache_cannot_be_written(tmp_path, monkeypatch):
+    import errno
+    import logging
+
+    from spom.narration.cache import NarrativeCache, narrate_images
+
+    images = _images(tmp_path / "img", 3)
+    _unwritable_below(monkeypatch, tmp_path / "narratives", errno.ENOSPC)
+    warned = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = lambda record: warned.append(record.getMessage())
+    logging.getLogger("spom").addHandler(handler)  # the spom logger's own: the CLI may stop propagation
+    try:
+        done = narrate_images(_Echo(), images, ["open the drawer"] * 3, NarrativeCache(tmp_path / "narratives"),
+                              progress=False)
+    finally:
+        logging.getLogger("spom").removeHandler(handler)
+    assert done.counts["narrated"] == 3 and all(t.startswith("in the image") for t in done.texts)
+    assert len(warned) == 1 and "narrative cache" in warned[0] and "no space left on device" in warned[0]

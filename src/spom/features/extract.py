@@ -35,6 +35,15 @@ def cache_id(backbone: Backbone, precision: str = "fp32") -> str:
     return backbone.id if precision == "fp32" else f"{backbone.id}|{precision}"
 
 
+def stored_shapes(backbone: Backbone) -> dict[str, tuple]:
+    """The arrays of one item as the cache keeps them: each output (tokens × dim; a dim of 0 is
+    not known before the first call) and the mask of each text output of several tokens."""
+    shapes = dict(backbone.outputs)
+    if backbone.kind == "text":
+        shapes.update({f"{name}_mask": (tokens,) for name, (tokens, _) in backbone.outputs.items() if tokens > 1})
+    return shapes
+
+
 def _prefetched(chunks: list, load):
     """(chunk, load(chunk)) in order, the next chunk loading in a thread meanwhile."""
     if not chunks:
@@ -57,12 +66,13 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
     key_of = text_key if text else image_key
     bid = cache_id(backbone, precision)
     keys = [key_of(it) for it in items]
+    shapes = stored_shapes(backbone)
     found: dict[str, dict] = {}
     todo: dict[str, object] = {}
     for key, it in zip(keys, items):
         if key in found or key in todo:
             continue
-        hit = cache.get(bid, key) if cache is not None else None
+        hit = cache.get(bid, key, shapes) if cache is not None else None
         if hit is None:
             todo[key] = it
         else:

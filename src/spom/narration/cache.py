@@ -3,7 +3,8 @@
 An entry holds the description, or the reason the narrator failed for that image (a failure
 entry): a later run neither re-asks a narrated image nor, unless told to retry failures, a failed
 one. Writes are atomic and happen as each answer arrives, so an interrupted run resumes where it
-stopped. An image whose narration failed has "narrative missing" (the paper's Narrative
+stopped; an entry that cannot be written (a full or read-only disk) is a warning, once per cache,
+and the run goes on with the answer in memory. An image whose narration failed has "narrative missing" (the paper's Narrative
 Deficiency case); `representation/assemble.py` gives it zero NR features instead of aborting.
 
 The cache lives in the feature cache folder, under `narratives/`.
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,8 +23,10 @@ from tqdm.auto import tqdm
 
 from spom.apiclient import ApiError
 from spom.atomic import atomic_write_json
+from spom.errors import SpomError
 from spom.features.cache import image_key
 from spom.narration.narrator import PAPER_PROMPT, NarrationError, Narrator, narrative_prompt
+from spom.runlog import log
 
 
 def narrative_cache_dir(feature_cache_root) -> Path:
@@ -32,6 +36,7 @@ def narrative_cache_dir(feature_cache_root) -> Path:
 class NarrativeCache:
     def __init__(self, root):
         self.root = Path(root)
+        self._warned = False
 
     @staticmethod
     def key(narrator_id: str, img_key: str, prompt: str) -> str:
@@ -54,15 +59,27 @@ class NarrativeCache:
             entry = json.loads(path.read_text())
             ok = entry.get("narrator") == narrator_id and (
                 (isinstance(entry.get("text"), str) and entry["text"].strip()) or isinstance(entry.get("error"), str))
-        except (OSError, UnicodeDecodeError, ValueError, AttributeError):
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError):  # a folder too: IsADirectoryError
             ok = False
         if not ok:
-            path.unlink(missing_ok=True)
+            try:
+                if path.is_dir():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink(missing_ok=True)
+            except OSError:  # a read-only cache: asked again all the same
+                pass
             return None
         return entry
 
     def put(self, narrator_id: str, key: str, entry: dict) -> None:
-        atomic_write_json(self._path(narrator_id, key), {"narrator": narrator_id, **entry})
+        try:
+            atomic_write_json(self._path(narrator_id, key), {"narrator": narrator_id, **entry})
+        except (OSError, SpomError) as e:  # SpomError: a full or read-only disk (spom.atomic)
+            if not self._warned:
+                log.warning(f"warning: narrative cache {self.root} cannot be written ({e}); going on without "
+                            "caching, so images are narrated again next time")
+                self._warned = True
 
 
 @dataclass
