@@ -4,6 +4,7 @@ nothing is left half-written, and the user reads one line, never a traceback."""
 
 import json
 import math
+import os
 import shutil
 
 import pytest
@@ -154,7 +155,6 @@ def test_a_kill_while_a_folder_is_replaced_keeps_the_old_one_and_the_next_call_c
 
 def test_a_failed_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
     import errno
-    import os
 
     from spom.atomic import replace_dir
 
@@ -176,7 +176,6 @@ def test_a_failed_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
 
 def _disk_events(monkeypatch):
     """fsync and rename calls, in order: ("fsync", "file" | "folder"), ("rename",)."""
-    import os
     import stat
 
     events = []
@@ -220,7 +219,6 @@ def _full_disk_at(monkeypatch, bigger_than: int = 0):
     """fsync fails as on a full disk (delayed allocation reports it there) for files larger
     than `bigger_than` bytes."""
     import errno
-    import os
     import stat
 
     real = os.fsync
@@ -310,7 +308,6 @@ def _tmpfs_shell():
 
 def test_train_onto_a_really_full_tmpfs(synthetic_dataset, tmp_path, cache):
     """The same as above on a real full file system: errors raised by the OS where they are."""
-    import os
     import subprocess
     import sys
 
@@ -385,7 +382,6 @@ def test_a_cache_entry_not_of_the_backbones_outputs_is_recomputed(tmp_path, effn
 
 def _unwritable_below(monkeypatch, root, err):
     """Creating any file below `root` fails with errno `err` (a full or read-only cache)."""
-    import os
     import tempfile
     from pathlib import Path
 
@@ -414,7 +410,6 @@ def test_eval_goes_on_when_the_cache_cannot_be_written(trained_run, synthetic_da
 
 
 def test_eval_with_a_read_only_cache_on_a_real_read_only_mount(trained_run, synthetic_dataset, tmp_path):
-    import os
     import subprocess
     import sys
 
@@ -495,3 +490,92 @@ def test_narration_goes_on_when_its_cache_cannot_be_written(tmp_path, monkeypatc
         logging.getLogger("spom").removeHandler(handler)
     assert done.counts["narrated"] == 3 and all(t.startswith("in the image") for t in done.texts)
     assert len(warned) == 1 and "narrative cache" in warned[0] and "no space left on device" in warned[0]
+
+
+# ---- 5. a killed build ---------------------------------------------------------------------------
+
+def _processes():
+    """pid → (parent pid, state, command line) of every process (Linux /proc)."""
+    from pathlib import Path
+
+    out = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:  # ended meanwhile
+            continue
+        out[int(stat.parent.name)] = (int(fields[1]), fields[0], cmdline)
+    return out
+
+
+needs_proc = pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads processes from /proc")
+
+
+@needs_proc
+def test_killing_a_metaworld_build_ends_its_workers(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pytest.importorskip("metaworld")
+    cmd = [sys.executable, "-m", "spom.cli", "data", "metaworld", "--out", str(tmp_path / "mw"), "--episodes", "8",
+           "--tasks", "drawer-open", "drawer-close", "--size", "32", "--frames", "2", "--workers", "2"]
+    proc = subprocess.Popen(cmd, env={"MUJOCO_GL": "egl", **os.environ}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    workers = []
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None and len(workers) < 2:
+            workers = [pid for pid, (ppid, _, cmdline) in _processes().items()
+                       if ppid == proc.pid and "spawn_main" in cmdline]
+            time.sleep(0.05)
+        assert len(workers) == 2, "the build did not start its two workers"
+        time.sleep(1.0)  # into their set-up or first episode
+    finally:
+        proc.kill()  # SIGKILL: the build runs no cleanup at all
+        proc.wait(timeout=30)
+    deadline = time.time() + 10
+    alive = workers
+    while alive and time.time() < deadline:
+        time.sleep(0.1)
+        procs = _processes()
+        alive = [pid for pid in workers if pid in procs and procs[pid][1] != "Z"]  # a zombie has ended
+    for pid in alive:  # not left running after the test either
+        os.kill(pid, signal.SIGKILL)
+    assert alive == [], "workers outlived the killed build"
+
+
+@needs_proc
+def test_off_linux_a_thread_ends_the_worker_with_its_parent(tmp_path):
+    """The portable fallback of the above: a worker whose parent is killed notices within seconds."""
+    import subprocess
+    import sys
+    import time
+
+    worker = ("import os, sys, time\n"
+              "sys.platform = 'darwin'  # no prctl: the watching thread\n"
+              "from spom.data.metaworld.builder import _end_with\n"
+              "_end_with(os.getppid())\n"
+              "time.sleep(60)\n")
+    parent = ("import subprocess, sys, time\n"
+              f"child = subprocess.Popen([sys.executable, '-c', {worker!r}])\n"
+              "print(child.pid, flush=True)\n"
+              "time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True)
+    child = int(proc.stdout.readline())
+    time.sleep(1.0)  # the child is watching
+    proc.kill()
+    proc.wait(timeout=30)
+    deadline = time.time() + 10
+    while time.time() < deadline and _alive(child):
+        time.sleep(0.1)
+    if _alive(child):
+        os.kill(child, 9)
+        pytest.fail("the worker outlived its killed parent")
+
+
+def _alive(pid: int) -> bool:
+    procs = _processes()
+    return pid in procs and procs[pid][1] != "Z"

@@ -7,8 +7,13 @@ and split are derived from them, so parallel workers and resumed builds give the
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
+import os
 import signal
+import sys
+import threading
+import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -172,11 +177,31 @@ _WORKER: _EpisodeMaker | None = None
 _STOP = None  # set by the parent when the build is interrupted
 
 
-def _worker_init(opts: _Options, stop) -> None:
+def _worker_init(opts: _Options, stop, parent: int) -> None:
     global _WORKER, _STOP
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    _end_with(parent)
     quiet_simulator()
     _WORKER, _STOP = _EpisodeMaker(opts), stop
+
+
+def _end_with(parent: int) -> None:
+    """This worker ends when the build process does, even killed (SIGKILL runs no clean-up, and
+    an orphaned worker would hold its simulators forever): Linux sends it SIGTERM then; elsewhere
+    a thread watches for the parent to change."""
+    try:
+        watched = sys.platform.startswith("linux") and ctypes.CDLL(None).prctl(1, signal.SIGTERM) == 0  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        watched = False
+    if os.getppid() != parent:  # gone already, before that took effect
+        os._exit(1)
+    if not watched:
+        def watch():
+            while os.getppid() == parent:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="spom-parent-watch", daemon=True).start()
 
 
 def _worker_run(plans: list[_Plan]) -> list[dict]:
@@ -204,7 +229,7 @@ def _run_parallel(units: list, opts: _Options, workers: int, save) -> None:
     # pool (unlike multiprocessing.Pool) reports a worker that died instead of waiting forever.
     context = multiprocessing.get_context("spawn")
     stop = context.Event()
-    with ProcessPoolExecutor(workers, context, _worker_init, (opts, stop)) as pool:
+    with ProcessPoolExecutor(workers, context, _worker_init, (opts, stop, os.getpid())) as pool:
         futures = [pool.submit(_worker_run, unit) for unit in units]
         try:
             for done in as_completed(futures):
