@@ -579,3 +579,68 @@ def test_off_linux_a_thread_ends_the_worker_with_its_parent(tmp_path):
 def _alive(pid: int) -> bool:
     procs = _processes()
     return pid in procs and procs[pid][1] != "Z"
+
+
+# ---- 6. a checkpoint is data, never code ---------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def torchscript(tmp_path_factory):
+    """A CLIP ResNet saved as OpenAI ships it: a TorchScript archive (code and weights)."""
+    from tiny_models import save_clip_resnet
+
+    return save_clip_resnet(tmp_path_factory.mktemp("rn") / "ts", fmt="torchscript")
+
+
+def _jit_loads(monkeypatch):
+    import torch
+
+    loads, real = [], torch.jit.load
+
+    def load(path, *args, **kw):
+        loads.append(str(path))
+        return real(path, *args, **kw)
+
+    monkeypatch.setattr(torch.jit, "load", load)
+    return loads
+
+
+@pytest.mark.parametrize("disguise", ["RN101.pt", "open_clip_pytorch_model.bin"])
+def test_a_checkpoint_naming_torchscript_is_refused_unless_trusted(trained_run, torchscript, tmp_path, monkeypatch,
+                                                                   disguise):
+    named = tmp_path / "weights" / disguise  # as .bin too: what the file holds counts, not its name
+    named.parent.mkdir()
+    shutil.copyfile(torchscript, named)
+    bad = _bad_checkpoint(trained_run, tmp_path, _set(("preset", "representation", "ar"), [f"clip-rn:{named}:pooled"]))
+    loads = _jit_loads(monkeypatch)
+    monkeypatch.delenv("SPOM_TRUST_TORCHSCRIPT", raising=False)
+    with pytest.raises(SpomError) as e:
+        spom.load(bad, device="cpu")
+    msg = str(e.value)
+    assert loads == [] and str(named) in msg and "TorchScript" in msg and "SPOM_TRUST_TORCHSCRIPT=1" in msg
+    assert "\n" not in msg
+    for trust in ("1", str(named)):  # every file, or this one
+        monkeypatch.setenv("SPOM_TRUST_TORCHSCRIPT", trust)
+        assert f"clip-rn:{named}" in spom.load(bad, device="cpu").pool.ids()
+    assert loads == [str(named)] * 2
+
+
+def test_torchscript_the_user_names_loads(torchscript, monkeypatch):
+    from spom.backbones import create_backbone
+
+    loads = _jit_loads(monkeypatch)
+    monkeypatch.delenv("SPOM_TRUST_TORCHSCRIPT", raising=False)
+    assert create_backbone(f"clip-rn:{torchscript}").outputs["pooled"] == (1, 16)
+    assert loads == [str(torchscript)]
+
+
+def test_openais_own_archives_load_from_a_checkpoint(trained_run, torchscript, tmp_path, monkeypatch):
+    """OpenAI's published RN101.pt (known by its SHA-256, as the clip package checks it) is trusted."""
+    import hashlib
+
+    from spom.backbones import clip_resnet
+
+    bad = _bad_checkpoint(trained_run, tmp_path, _set(("preset", "representation", "ar"),
+                                                      [f"clip-rn:{torchscript}:pooled"]))
+    monkeypatch.delenv("SPOM_TRUST_TORCHSCRIPT", raising=False)
+    monkeypatch.setitem(clip_resnet.OPENAI_SHA256, hashlib.sha256(torchscript.read_bytes()).hexdigest(), "tiny")
+    spom.load(bad, device="cpu")

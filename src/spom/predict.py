@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from spom.backbones.registry import named_by_checkpoint
 from spom.device import describe
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
@@ -27,6 +28,8 @@ class Predictor:
         # Fine-tuned backbones run inside the model (on pixels), with the checkpoint's weights.
         self.pool = BackbonePool(self.preset.representation, model.layout.fine_tuned, model.layout,
                                  model.device, precision)
+        with named_by_checkpoint(model.checkpoint):  # every backbone made now, as the checkpoint names it
+            self.backbone_ids = self.pool.ids()
 
     @classmethod
     def load(cls, path, device="auto", precision: str = "fp32", operating_point: str = DEFAULT) -> "Predictor":
@@ -46,7 +49,7 @@ class Predictor:
 
     def _check_backbones(self, path) -> None:
         # The same weights *and* preprocessing as in training, or the features mean something else.
-        have, want = self.pool.ids(), self.config.get("backbones", {})
+        have, want = self.backbone_ids, self.config.get("backbones", {})
         for name, bid in want.items():
             if have.get(name) != bid:
                 raise SpomError(f"{path}: checkpoint was trained with backbone {bid!r}; "

@@ -13,13 +13,22 @@ OpenAI's own download, ~/.cache/clip/RN101.pt (or $CLIP_CACHE/RN101.pt). The arc
 off the tensor shapes, as OpenAI's build_model does. The text side needs CLIP's BPE tokenizer:
 `vocab.json` + `merges.txt` (or `tokenizer.json`) next to the checkpoint or in the hub repo, or
 OpenAI's `bpe_simple_vocab_16e6.txt.gz` next to the checkpoint.
+
+A TorchScript archive is code as well as weights: `torch.jit.load` runs it. One that the user
+names (a preset, `--sr`, `clip-rn101`) loads; one named only by a spom checkpoint (made by
+someone else, perhaps) loads when it is one of OpenAI's published archives (by SHA-256, as the
+`clip` package checks them) or when SPOM_TRUST_TORCHSCRIPT is 1 or lists the file
+(os.pathsep-separated paths), and is refused otherwise. Safetensors and pickled state dicts
+(read with weights_only) are data only.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pickle
 import warnings
+import zipfile
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +39,7 @@ from torch import nn
 
 from spom.backbones.hf import not_loaded, quiet_transformers
 from spom.backbones.imageprep import CLIPTransform
-from spom.backbones.registry import Backbone, TrainableImageBackbone, register, register_prefix
+from spom.backbones.registry import Backbone, TrainableImageBackbone, naming_checkpoint, register, register_prefix
 from spom.errors import SpomError
 
 RN101_HUB = "timm/resnet101_clip.openai"
@@ -38,6 +47,15 @@ OPEN_CLIP_FILES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin")
 OPENAI_BPE = "bpe_simple_vocab_16e6.txt.gz"
 # Kept in the OpenAI archive's state dict next to the weights; not parameters.
 _NON_WEIGHTS = ("input_resolution", "context_length", "vocab_size")
+TRUST_ENV = "SPOM_TRUST_TORCHSCRIPT"
+# SHA-256 of OpenAI's CLIP ResNet archives: the hash in each download URL of the `clip` package.
+OPENAI_SHA256 = {
+    "afeb0e10f9e5a86da6080e35cf09123aca3b358a0c3e3b6c78a7b63bc04b6762": "RN50",
+    "8fa8567bab74a42d41c5915025a8e4538c3bdbe8804a470a72f30b0d94fab599": "RN101",
+    "7e526bd135e493cef0776de27d5f42653e6b4c8bf9e0f653bb11773263205fdd": "RN50x4",
+    "52378b407f34354e150460fe41077663dd5b39c54cd0bfd2b27167a4a06ec9aa": "RN50x16",
+    "be1cfb55d75a9666199fb2206c106743da0f6468c9d327f3e0d0a543a9919d9c": "RN50x64",
+}
 
 
 @dataclass(frozen=True)
@@ -218,21 +236,24 @@ class CLIPResNet(nn.Module):
 
 # ---- loading -----------------------------------------------------------------------------------
 
-def _read_state_dict(path: Path) -> dict:
+def _read_state_dict(path: Path, trusted: bool = False) -> dict:
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
 
         sd = load_file(str(path))
-    else:
+    elif _is_torchscript(path):  # by what it holds: a .bin can be TorchScript too
+        _may_run(path, trusted)
         try:
             with warnings.catch_warnings():  # torch.jit is deprecated, but it is OpenAI's format
                 warnings.simplefilter("ignore")
                 sd = torch.jit.load(str(path), map_location="cpu").state_dict()
-        except RuntimeError:  # not a TorchScript archive: a pickled state dict (open_clip .bin)
-            try:
-                sd = torch.load(str(path), map_location="cpu", weights_only=True)
-            except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
-                raise SpomError(f"{path}: not a CLIP checkpoint ({str(e).splitlines()[0]})") from None
+        except RuntimeError as e:
+            raise SpomError(f"{path}: not a CLIP checkpoint ({str(e).splitlines()[0]})") from None
+    else:  # a pickled state dict (open_clip .bin)
+        try:
+            sd = torch.load(str(path), map_location="cpu", weights_only=True)
+        except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
+            raise SpomError(f"{path}: not a CLIP checkpoint ({str(e).splitlines()[0]})") from None
     if not isinstance(sd, dict):
         raise SpomError(f"{path}: not a CLIP checkpoint (holds a {type(sd).__name__}, not a state dict)")
     sd = sd.get("state_dict", sd)  # an open_clip training checkpoint
@@ -240,6 +261,33 @@ def _read_state_dict(path: Path) -> dict:
     if "visual.attnpool.positional_embedding" not in sd:
         raise SpomError(f"{path}: not a CLIP ResNet checkpoint (no visual.attnpool weights)")
     return {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+
+
+def _is_torchscript(path: Path) -> bool:
+    """A TorchScript archive: a zip with code (and constants.pkl, as torch tells them apart)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(n.count("/") == 1 and n.endswith("/constants.pkl") for n in z.namelist())
+    except (zipfile.BadZipFile, OSError):
+        return False
+
+
+def _may_run(path: Path, trusted: bool) -> None:
+    """Refuses a TorchScript file named only by a checkpoint (see the module docstring)."""
+    if trusted or naming_checkpoint() is None:
+        return
+    trust = os.environ.get(TRUST_ENV, "")
+    if trust == "1" or path.resolve() in {Path(p).expanduser().resolve() for p in trust.split(os.pathsep) if p}:
+        return
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    if digest.hexdigest() in OPENAI_SHA256:
+        return
+    raise SpomError(f"{path}: a TorchScript file named by the checkpoint, not by you: loading it would run the "
+                    f"code inside it, and a checkpoint is data, not code; if you trust this file, set "
+                    f"{TRUST_ENV}=1 (or {TRUST_ENV}={path})")
 
 
 def resolve_checkpoint(source: str) -> tuple[Path, str]:
@@ -266,9 +314,10 @@ def resolve_checkpoint(source: str) -> tuple[Path, str]:
                                "a checkpoint file or folder ('clip-rn:/path/to/RN101.pt' in the preset)"))
 
 
-def load_clip_resnet(source: str, image: bool = True, text: bool = True) -> CLIPResNet:
+def load_clip_resnet(source: str, image: bool = True, text: bool = True, trusted: bool = False) -> CLIPResNet:
+    """trusted: the source is spom's own choice (clip-rn101), not the checkpoint's."""
     path, _ = resolve_checkpoint(source)
-    sd = _read_state_dict(path)
+    sd = _read_state_dict(path, trusted)
     model = CLIPResNet(CLIPResNetConfig.from_state_dict(sd), image=image, text=text)
     model.load_towers(sd)
     return model.eval()
@@ -284,8 +333,8 @@ def _rn101_source() -> str:
 
 class CLIPResNetImage(TrainableImageBackbone):
 
-    def __init__(self, source: str, label: str | None = None):
-        self.net = load_clip_resnet(source, text=False)
+    def __init__(self, source: str, label: str | None = None, trusted: bool = False):
+        self.net = load_clip_resnet(source, text=False, trusted=trusted)
         cfg = self.net.cfg
         self.transform = CLIPTransform(cfg.image_resolution)
         self.id = f"clip-rn:{label or source}@{self.transform.tag()}"
@@ -303,9 +352,9 @@ class CLIPResNetImage(TrainableImageBackbone):
 class CLIPResNetText(Backbone):
     kind = "text"
 
-    def __init__(self, source: str, label: str | None = None):
+    def __init__(self, source: str, label: str | None = None, trusted: bool = False):
         path, tokenizer_at = resolve_checkpoint(source)
-        self.model = load_clip_resnet(source, image=False)
+        self.model = load_clip_resnet(source, image=False, trusted=trusted)
         self.tokenizer = _tokenizer(tokenizer_at, path, self.model.cfg.vocab_size)
         self.context = self.model.cfg.context_length
         self.id = f"clip-rn-text:{label or source}@tok{self.context}"
@@ -369,5 +418,6 @@ def tokenizer_from_openai_bpe(path: Path):
 
 register_prefix("clip-rn")(CLIPResNetImage)
 register_prefix("clip-rn-text")(CLIPResNetText)
-register("clip-rn101")(lambda: CLIPResNetImage(_rn101_source(), label="openai/RN101"))
-register("clip-rn101-text")(lambda: CLIPResNetText(_rn101_source(), label="openai/RN101"))
+# Their file is the user's own download of OpenAI's archive (or the hub copy), whoever names them.
+register("clip-rn101")(lambda: CLIPResNetImage(_rn101_source(), label="openai/RN101", trusted=True))
+register("clip-rn101-text")(lambda: CLIPResNetText(_rn101_source(), label="openai/RN101", trusted=True))

@@ -11,11 +11,17 @@ sentence-transformers encoder through `from_pretrained`.
 
 This module imports no family: each family module registers itself when imported, and the
 package `spom.backbones` imports them all (as timm does), so callers import from the package.
+
+A backbone created within `named_by_checkpoint(...)` was named by a checkpoint, i.e. by whoever
+made it, not by the user: its family loads only data from the files it names, never code
+(clip_resnet: TorchScript).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from contextlib import contextmanager
+from contextvars import ContextVar
 from typing import Callable
 
 import torch
@@ -117,3 +123,21 @@ def create_backbone(name: str) -> Backbone:
     if name not in _REGISTRY:
         raise SpomError(f"unknown backbone {name!r} (available: {', '.join(available_backbones())})")
     return _REGISTRY[name]()
+
+
+_NAMED_BY: ContextVar[str | None] = ContextVar("spom_backbones_named_by", default=None)
+
+
+@contextmanager
+def named_by_checkpoint(checkpoint):
+    """Backbones created within are named by `checkpoint` (a folder or repo id; None: by the user)."""
+    token = _NAMED_BY.set(None if checkpoint is None else str(checkpoint))
+    try:
+        yield
+    finally:
+        _NAMED_BY.reset(token)
+
+
+def naming_checkpoint() -> str | None:
+    """The checkpoint that named the backbone being created, or None when the user did."""
+    return _NAMED_BY.get()

@@ -41,6 +41,7 @@ class PretrainedModel(nn.Module):
 
     config_class: type  # the decoder config dataclass, set by the subclass
     config: dict = {}
+    checkpoint: str | None = None  # the folder it was loaded from: it named the backbones, not the user
 
     def save_pretrained(self, folder, preset: dict, meta: dict) -> Path:
         """Write the checkpoint folder atomically (temp folder, then rename). preset: the
@@ -95,8 +96,10 @@ class PretrainedModel(nn.Module):
         except SpomError as e:
             raise SpomError(f"{where}: {e}") from None
         from spom.backbones import create_backbone
+        from spom.backbones.registry import named_by_checkpoint
 
-        model = cls(decoder, layout, {n: create_backbone(n) for n in layout.fine_tuned})
+        with named_by_checkpoint(folder):
+            model = cls(decoder, layout, {n: create_backbone(n) for n in layout.fine_tuned})
         try:
             state = load_file(str(weights))
             if config["format_version"] == 1 and layout.fine_tuned:  # was FineTuned(decoder, nets)
@@ -105,6 +108,7 @@ class PretrainedModel(nn.Module):
         except Exception as e:  # safetensors and torch raise several types for bad files
             raise SpomError(f"{weights}: weights do not match the checkpoint config ({str(e).splitlines()[0]})") from None
         model.config = config
+        model.checkpoint = str(folder)
         return model.to(device).eval()
 
     def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
