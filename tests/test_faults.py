@@ -2,16 +2,41 @@
 full disk, a broken cache, a killed build, a checkpoint naming code to run. Nothing is lost,
 nothing is left half-written, and the user reads one line, never a traceback."""
 
+import dataclasses
+import errno
+import hashlib
 import json
+import logging
 import math
 import os
+import re
 import shutil
+import signal
+import stat
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
+from PIL import Image
 
 import spom
-from conftest import run
+from conftest import preset_file, run, tiny_preset
+from spom import runlog
+from spom.atomic import atomic_write_bytes, atomic_write_json, copy_dir, replace_dir
+from spom.backbones import clip_resnet, create_backbone
+from spom.data.layout import read_dataset
 from spom.errors import SpomError
+from spom.experiment import train_run
+from spom.features.cache import FeatureCache, image_key
+from spom.features.extract import encode_cached
+from spom.model.pretrained import resolve
+from spom.narration.cache import NarrativeCache, narrate_images
+from tiny_models import save_clip_resnet
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +72,8 @@ CALIBRATION = [
     (("temperature",), "1", "temperature"),
     (("threshold",), 5, "threshold"),
     (("operating_points", "accuracy", "threshold"), 5, "operating_points.accuracy.threshold"),
-    (("operating_points", "conformal:0.1", "failure_at_most"), -0.5, "operating_points.conformal:0.1.failure_at_most"),
+    (("operating_points", "conformal:0.1", "failure_at_most"), -0.5,
+     "operating_points.conformal:0.1.failure_at_most"),
     (("operating_points",), [], "operating_points"),
     (("validation", "p_success", 0), 5.0, "validation.p_success"),
     (("validation", "p_success", 0), None, "validation.p_success"),
@@ -86,14 +112,12 @@ def test_cli_predict_with_temperature_zero_says_so_instead_of_printing_nan(train
     code, out, err = run(capsys, "predict", "--checkpoint", bad, "--instruction", test_episode.instruction,
                          "--before", test_episode.before, "--after", test_episode.after, "--json",
                          "--device", "cpu")
-    assert code == 2 and out == "" and "NaN" not in out
+    assert code == 2 and out == ""  # no "p_success": NaN
     assert err.startswith("spom: error: ") and "config.json" in err and "'temperature'" in err
     assert len(err.strip().splitlines()) == 1
 
 
 def test_json_is_never_written_with_nan(tmp_path):
-    from spom.atomic import atomic_write_json
-
     path = tmp_path / "report.json"
     with pytest.raises(SpomError) as e:
         atomic_write_json(path, {"metrics": {"auroc": math.nan}})
@@ -102,12 +126,6 @@ def test_json_is_never_written_with_nan(tmp_path):
 
 
 def test_training_that_diverges_says_so(synthetic_dataset, tmp_path, cache):
-    import dataclasses
-
-    from conftest import tiny_preset
-    from spom.data.layout import read_dataset
-    from spom.experiment import train_run
-
     preset = tiny_preset(2)
     preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, lr=1e30))
     with pytest.raises(SpomError, match=r"training diverged .* lower train.lr") as e:
@@ -124,12 +142,6 @@ def _folder(path, text):
 
 
 def test_a_kill_while_a_folder_is_replaced_keeps_the_old_one_and_the_next_call_cleans_up(tmp_path):
-    import subprocess
-    import sys
-
-    from spom.atomic import replace_dir
-    from spom.model.pretrained import resolve
-
     final = _folder(tmp_path / "checkpoint", "old")
     new = _folder(tmp_path / ".checkpoint.new", "new")
     # Killed (no handler runs) just before the new folder is renamed into place.
@@ -143,7 +155,8 @@ def test_a_kill_while_a_folder_is_replaced_keeps_the_old_one_and_the_next_call_c
             "os.rename = rename\n"
             f"replace_dir({str(new)!r}, {str(final)!r})\n")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 9
-    kept = [p for p in tmp_path.iterdir() if (p / "config.json").is_file() and (p / "config.json").read_text() == "old"]
+    kept = [p for p in tmp_path.iterdir() if (p / "config.json").is_file()
+            and (p / "config.json").read_text() == "old"]
     assert kept, "the old folder was deleted before the new one was in place"
     assert not final.exists()
     with pytest.raises(SpomError, match="checkpoint not found"):  # what is left aside is not the checkpoint
@@ -154,10 +167,6 @@ def test_a_kill_while_a_folder_is_replaced_keeps_the_old_one_and_the_next_call_c
 
 
 def test_a_failed_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
-    import errno
-
-    from spom.atomic import replace_dir
-
     final = _folder(tmp_path / "checkpoint", "old")
     new = _folder(tmp_path / ".checkpoint.new", "new")
     real = os.rename
@@ -176,7 +185,6 @@ def test_a_failed_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
 
 def _disk_events(monkeypatch):
     """fsync and rename calls, in order: ("fsync", "file" | "folder"), ("rename",)."""
-    import stat
 
     events = []
     real_fsync, real_rename, real_replace = os.fsync, os.rename, os.replace
@@ -198,8 +206,6 @@ def _disk_events(monkeypatch):
 
 
 def test_atomic_writes_are_on_disk_before_the_rename_and_the_rename_after(tmp_path, monkeypatch):
-    from spom.atomic import atomic_write_bytes, replace_dir
-
     events = _disk_events(monkeypatch)
     atomic_write_bytes(tmp_path / "a.json", b"{}")
     assert events == [("fsync", "file"), ("rename",), ("fsync", "folder")]
@@ -218,8 +224,6 @@ def test_atomic_writes_are_on_disk_before_the_rename_and_the_rename_after(tmp_pa
 def _full_disk_at(monkeypatch, bigger_than: int = 0):
     """fsync fails as on a full disk (delayed allocation reports it there) for files larger
     than `bigger_than` bytes."""
-    import errno
-    import stat
 
     real = os.fsync
 
@@ -237,20 +241,16 @@ def _leftovers(root):
 
 
 def test_a_full_disk_is_one_line_naming_the_file_and_the_old_file_stays(tmp_path, monkeypatch):
-    from spom.atomic import atomic_write_json
-
     path = tmp_path / "report.json"
     atomic_write_json(path, {"old": True})
     _full_disk_at(monkeypatch)
-    with pytest.raises(SpomError, match=f"no space left on device writing {path}$"):
+    with pytest.raises(SpomError, match=re.escape(f"no space left on device writing {path}") + "$"):
         atomic_write_json(path, {"new": True})
     assert json.loads(path.read_text()) == {"old": True} and _leftovers(tmp_path) == []
 
 
 def test_train_on_a_full_disk_says_so_and_leaves_no_temp_folders(synthetic_dataset, trained_run, tmp_path, cache,
                                                                   monkeypatch, capsys):
-    from conftest import preset_file, tiny_preset
-
     out = tmp_path / "run"
     old = out / "seed0" / "checkpoint"
     shutil.copytree(trained_run / "checkpoint", old)  # an earlier run's, in the same folder
@@ -264,36 +264,28 @@ def test_train_on_a_full_disk_says_so_and_leaves_no_temp_folders(synthetic_datas
 
 
 def test_copy_dir_on_a_full_disk_leaves_no_temp_folder(trained_run, tmp_path, monkeypatch):
-    from spom.atomic import copy_dir
-
     _full_disk_at(monkeypatch, bigger_than=100_000)
-    with pytest.raises(SpomError, match=f"no space left on device writing {tmp_path / 'checkpoint'}$"):
+    wrote = tmp_path / "checkpoint"
+    with pytest.raises(SpomError, match=re.escape(f"no space left on device writing {wrote}") + "$"):
         copy_dir(trained_run / "checkpoint", tmp_path / "checkpoint")
     assert list(tmp_path.iterdir()) == []
 
 
 def test_the_epoch_log_on_a_full_disk_is_one_line(synthetic_dataset, tmp_path, cache, monkeypatch):
-    import errno
-
-    from conftest import tiny_preset
-    from spom import runlog
-    from spom.data.layout import read_dataset
-    from spom.experiment import train_run
-
     def writer(self, model, seed):
         def write(record):
             raise OSError(errno.EDQUOT, "Disk quota exceeded")
         return write
 
     monkeypatch.setattr(runlog.EpochLog, "writer", writer)
-    with pytest.raises(SpomError, match=f"disk quota exceeded writing {tmp_path / 'run' / 'metrics.jsonl'}$"):
+    log = tmp_path / "run" / "metrics.jsonl"
+    with pytest.raises(SpomError, match=re.escape(f"disk quota exceeded writing {log}") + "$"):
         train_run(read_dataset(synthetic_dataset), tmp_path / "run", tiny_preset(1), cache_dir=cache, progress=False)
 
 
 def _tmpfs_shell():
     """A command prefix that runs a shell in its own mount namespace (unprivileged: a user
     namespace too), where a small tmpfs can be mounted; None where the system allows neither."""
-    import subprocess
 
     for prefix in (["unshare", "-rm"], ["unshare", "-m"]):
         try:
@@ -308,10 +300,7 @@ def _tmpfs_shell():
 
 def test_train_onto_a_really_full_tmpfs(synthetic_dataset, tmp_path, cache):
     """The same as above on a real full file system: errors raised by the OS where they are."""
-    import subprocess
-    import sys
 
-    from conftest import preset_file, tiny_preset
 
     prefix = _tmpfs_shell()
     if prefix is None:
@@ -321,7 +310,8 @@ def test_train_onto_a_really_full_tmpfs(synthetic_dataset, tmp_path, cache):
     cmd = [sys.executable, "-m", "spom.cli", "train", "--data", str(synthetic_dataset), "--out", str(out / "run"),
            "--cache", str(cache), "--preset", preset_file(tmp_path, tiny_preset(1)), "--device", "cpu"]
     # the temp files and folders left on the tmpfs are listed before it goes with the namespace
-    script = f'mount -t tmpfs -o size=128k tmpfs "{out}" || exit 99; "$@"; rc=$?; echo LEFT:; find "{out}" -name ".*"; exit $rc'
+    script = (f'mount -t tmpfs -o size=128k tmpfs "{out}" || exit 99; '
+              f'"$@"; rc=$?; echo LEFT:; find "{out}" -name ".*"; exit $rc')
     got = subprocess.run(prefix + ["sh", "-c", script, "sh", *cmd], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "SPOM_THREADS": "1"})
     assert got.returncode == 2, got.stderr[-2000:]
@@ -333,9 +323,6 @@ def test_train_onto_a_really_full_tmpfs(synthetic_dataset, tmp_path, cache):
 # ---- 4. the cache is an optimisation -------------------------------------------------------------
 
 def _images(folder, n):
-    import numpy as np
-    from PIL import Image
-
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(1)
     paths = []
@@ -347,18 +334,11 @@ def _images(folder, n):
 
 @pytest.fixture(scope="module")
 def effnet():
-    from spom.backbones import create_backbone
-
     return create_backbone("efficientnet-lite0")
 
 
 @pytest.mark.parametrize("damage", ["shape", "names", "folder"])
 def test_a_cache_entry_not_of_the_backbones_outputs_is_recomputed(tmp_path, effnet, damage):
-    import numpy as np
-
-    from spom.features.cache import FeatureCache, image_key
-    from spom.features.extract import encode_cached
-
     paths = _images(tmp_path / "img", 2)
     ref = encode_cached(effnet, paths, FeatureCache(tmp_path / "cache"), progress=False)
     cache = FeatureCache(tmp_path / "cache")
@@ -382,8 +362,6 @@ def test_a_cache_entry_not_of_the_backbones_outputs_is_recomputed(tmp_path, effn
 
 def _unwritable_below(monkeypatch, root, err):
     """Creating any file below `root` fails with errno `err` (a full or read-only cache)."""
-    import tempfile
-    from pathlib import Path
 
     real = tempfile.mkstemp
 
@@ -398,8 +376,6 @@ def _unwritable_below(monkeypatch, root, err):
 @pytest.mark.parametrize("err", ["ENOSPC", "EROFS"])
 def test_eval_goes_on_when_the_cache_cannot_be_written(trained_run, synthetic_dataset, tmp_path, monkeypatch, capsys,
                                                        err):
-    import errno
-
     cache, report = tmp_path / "cache", tmp_path / "report.json"
     _unwritable_below(monkeypatch, cache, getattr(errno, err))
     code, out, _ = run(capsys, "eval", "--checkpoint", trained_run, "--data", synthetic_dataset, "--cache", cache,
@@ -410,9 +386,6 @@ def test_eval_goes_on_when_the_cache_cannot_be_written(trained_run, synthetic_da
 
 
 def test_eval_with_a_read_only_cache_on_a_real_read_only_mount(trained_run, synthetic_dataset, tmp_path):
-    import subprocess
-    import sys
-
     prefix = _tmpfs_shell()
     if prefix is None:
         pytest.skip("no mount namespace here to mount a read-only tmpfs in")
@@ -457,8 +430,6 @@ class _Echo:
 
 
 def test_a_narrative_cache_entry_that_is_a_folder_is_asked_again(tmp_path):
-    from spom.narration.cache import NarrativeCache, narrate_images
-
     images = _images(tmp_path / "img", 2)
     cache = NarrativeCache(tmp_path / "narratives")
     narrate_images(_Echo(), images, ["open the drawer"] * 2, cache, progress=False)
@@ -472,10 +443,7 @@ def test_a_narrative_cache_entry_that_is_a_folder_is_asked_again(tmp_path):
 
 
 def test_narration_goes_on_when_its_cache_cannot_be_written(tmp_path, monkeypatch):
-    import errno
-    import logging
 
-    from spom.narration.cache import NarrativeCache, narrate_images
 
     images = _images(tmp_path / "img", 3)
     _unwritable_below(monkeypatch, tmp_path / "narratives", errno.ENOSPC)
@@ -496,7 +464,6 @@ def test_narration_goes_on_when_its_cache_cannot_be_written(tmp_path, monkeypatc
 
 def _processes():
     """pid → (parent pid, state, command line) of every process (Linux /proc)."""
-    from pathlib import Path
 
     out = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
@@ -514,11 +481,6 @@ needs_proc = pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads p
 
 @needs_proc
 def test_killing_a_metaworld_build_ends_its_workers(tmp_path):
-    import signal
-    import subprocess
-    import sys
-    import time
-
     pytest.importorskip("metaworld")
     cmd = [sys.executable, "-m", "spom.cli", "data", "metaworld", "--out", str(tmp_path / "mw"), "--episodes", "8",
            "--tasks", "drawer-open", "drawer-close", "--size", "32", "--frames", "2", "--workers", "2"]
@@ -550,9 +512,6 @@ def test_killing_a_metaworld_build_ends_its_workers(tmp_path):
 @needs_proc
 def test_off_linux_a_thread_ends_the_worker_with_its_parent(tmp_path):
     """The portable fallback of the above: a worker whose parent is killed notices within seconds."""
-    import subprocess
-    import sys
-    import time
 
     worker = ("import os, sys, time\n"
               "sys.platform = 'darwin'  # no prctl: the watching thread\n"
@@ -586,14 +545,11 @@ def _alive(pid: int) -> bool:
 @pytest.fixture(scope="module")
 def torchscript(tmp_path_factory):
     """A CLIP ResNet saved as OpenAI ships it: a TorchScript archive (code and weights)."""
-    from tiny_models import save_clip_resnet
 
     return save_clip_resnet(tmp_path_factory.mktemp("rn") / "ts", fmt="torchscript")
 
 
 def _jit_loads(monkeypatch):
-    import torch
-
     loads, real = [], torch.jit.load
 
     def load(path, *args, **kw):
@@ -610,7 +566,8 @@ def test_a_checkpoint_naming_torchscript_is_refused_unless_trusted(trained_run, 
     named = tmp_path / "weights" / disguise  # as .bin too: what the file holds counts, not its name
     named.parent.mkdir()
     shutil.copyfile(torchscript, named)
-    bad = _bad_checkpoint(trained_run, tmp_path, _set(("preset", "representation", "ar"), [f"clip-rn:{named}:pooled"]))
+    bad = _bad_checkpoint(trained_run, tmp_path,
+                          _set(("preset", "representation", "ar"), [f"clip-rn:{named}:pooled"]))
     loads = _jit_loads(monkeypatch)
     monkeypatch.delenv("SPOM_TRUST_TORCHSCRIPT", raising=False)
     with pytest.raises(SpomError) as e:
@@ -625,8 +582,6 @@ def test_a_checkpoint_naming_torchscript_is_refused_unless_trusted(trained_run, 
 
 
 def test_torchscript_the_user_names_loads(torchscript, monkeypatch):
-    from spom.backbones import create_backbone
-
     loads = _jit_loads(monkeypatch)
     monkeypatch.delenv("SPOM_TRUST_TORCHSCRIPT", raising=False)
     assert create_backbone(f"clip-rn:{torchscript}").outputs["pooled"] == (1, 16)
@@ -635,9 +590,7 @@ def test_torchscript_the_user_names_loads(torchscript, monkeypatch):
 
 def test_openais_own_archives_load_from_a_checkpoint(trained_run, torchscript, tmp_path, monkeypatch):
     """OpenAI's published RN101.pt (known by its SHA-256, as the clip package checks it) is trusted."""
-    import hashlib
 
-    from spom.backbones import clip_resnet
 
     bad = _bad_checkpoint(trained_run, tmp_path, _set(("preset", "representation", "ar"),
                                                       [f"clip-rn:{torchscript}:pooled"]))

@@ -4,8 +4,9 @@ An entry holds the description, or the reason the narrator failed for that image
 entry): a later run neither re-asks a narrated image nor, unless told to retry failures, a failed
 one. Writes are atomic and happen as each answer arrives, so an interrupted run resumes where it
 stopped; an entry that cannot be written (a full or read-only disk) is a warning, once per cache,
-and the run goes on with the answer in memory. An image whose narration failed has "narrative missing" (the paper's Narrative
-Deficiency case); `representation/assemble.py` gives it zero NR features instead of aborting.
+and the run goes on with the answer in memory. An image whose narration failed has "narrative
+missing" (the paper's Narrative Deficiency case); `representation/assemble.py` gives it zero NR
+features instead of aborting.
 
 The cache lives in the feature cache folder, under `narratives/`.
 """

@@ -174,6 +174,7 @@ class _EpisodeMaker:
 
 
 _WORKER: _EpisodeMaker | None = None
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 _STOP = None  # set by the parent when the build is interrupted
 
 
@@ -190,7 +191,7 @@ def _end_with(parent: int) -> None:
     an orphaned worker would hold its simulators forever): Linux sends it SIGTERM then; elsewhere
     a thread watches for the parent to change."""
     try:
-        watched = sys.platform.startswith("linux") and ctypes.CDLL(None).prctl(1, signal.SIGTERM) == 0  # PR_SET_PDEATHSIG
+        watched = sys.platform.startswith("linux") and ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM) == 0
     except (OSError, AttributeError):
         watched = False
     if os.getppid() != parent:  # gone already, before that took effect
