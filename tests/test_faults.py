@@ -34,7 +34,8 @@ from spom.errors import SpomError
 from spom.experiment import train_run
 from spom.features.cache import FeatureCache, image_key
 from spom.features.extract import encode_cached
-from spom.model.pretrained import resolve
+from spom.model import LambdaRepformer
+from spom.model.pretrained import _WRITTEN, resolve
 from spom.narration.cache import NarrativeCache, narrate_images
 from tiny_models import save_clip_resnet
 
@@ -181,6 +182,16 @@ def test_a_failed_rename_puts_the_old_folder_back(tmp_path, monkeypatch):
         replace_dir(new, final)
     assert (final / "config.json").read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == [".checkpoint.new", "checkpoint"]
+
+
+def test_a_checkpoint_save_killed_halfway_is_cleaned_up_by_the_next(trained_run, tmp_path):
+    model = LambdaRepformer.from_pretrained(trained_run)
+    _folder(tmp_path / ".checkpoint.tmp", "half")  # what a kill while saving leaves
+    model.save_pretrained(tmp_path / "checkpoint", model.config["preset"],
+                          {k: v for k, v in model.config.items() if k not in _WRITTEN})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint"]
+    assert LambdaRepformer.from_pretrained(tmp_path / "checkpoint").config["temperature"] == \
+        model.config["temperature"]
 
 
 def _disk_events(monkeypatch):

@@ -54,18 +54,18 @@ class PretrainedModel(nn.Module):
         text = json_text(config, folder / "config.json")
         # on the CPU: a checkpoint loads on any device; as bytes, so a full disk is an OSError
         weights = save({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()})
-        tmp = None
+        tmp = folder.with_name(f".{folder.name}.tmp")  # one name: what a kill left is removed here next time
         try:
             with writing(folder):
-                folder.parent.mkdir(parents=True, exist_ok=True)
-                tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+                if tmp.exists():
+                    shutil.rmtree(tmp)
+                tmp.mkdir(parents=True)
                 (tmp / "model.safetensors").write_bytes(weights)
                 (tmp / "config.json").write_text(text, encoding="utf-8")
                 (tmp / "README.md").write_text(model_card(config), encoding="utf-8")
                 replace_dir(tmp, folder)
         except BaseException:
-            if tmp is not None:
-                shutil.rmtree(tmp, ignore_errors=True)
+            shutil.rmtree(tmp, ignore_errors=True)
             raise
         self.config = config
         return folder
