@@ -1,7 +1,8 @@
 """Atomic file writes: temp file in the same folder, then rename. Readers never see half a file.
 
 Durable too: the file is fsynced before the rename and its folder after, so a power cut leaves
-the old file or the new one, never an empty one in its place. A full, over-quota or read-only
+the old file or the new one, never an empty one in its place (caches, which check what they
+read, skip it). A full, over-quota or read-only
 disk is a one-line SpomError naming what was being written, and no temp file stays behind.
 """
 
@@ -37,7 +38,8 @@ def writing(path):
         raise SpomError(f"{_DISK_ERRORS[e.errno]} writing {path}") from None
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
+def atomic_write_bytes(path, data: bytes, durable: bool = True) -> None:
+    """durable=False: no fsync, for files whose reader detects a torn one (a cache entry)."""
     path = Path(path)
     with writing(path):
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -45,14 +47,16 @@ def atomic_write_bytes(path, data: bytes) -> None:
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
+                if durable:
+                    f.flush()
+                    os.fsync(f.fileno())
             os.replace(tmp, path)
         except BaseException:
             with suppress(OSError):
                 os.unlink(tmp)
             raise
-        _fsync(path.parent)
+        if durable:
+            _fsync(path.parent)
 
 
 def atomic_write_json(path, obj) -> None:

@@ -90,7 +90,8 @@ class FeatureCache:
         tag = np.frombuffer(backbone_id.encode(), dtype=np.uint8)
         np.savez(buf, __backbone__=tag, **arrays)
         try:
-            atomic_write_bytes(self._path(backbone_id, key), buf.getvalue())
+            # not fsynced: a torn entry fails its CRC or shape check and is recomputed
+            atomic_write_bytes(self._path(backbone_id, key), buf.getvalue(), durable=False)
         except (OSError, SpomError) as e:  # SpomError: a full or read-only disk (spom.atomic)
             if not self._warned:
                 log.warning(f"warning: feature cache {self.root} cannot be written ({e}); going on without "
