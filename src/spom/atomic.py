@@ -2,8 +2,8 @@
 
 Durable too: the file is fsynced before the rename and its folder after, so a power cut leaves
 the old file or the new one, never an empty one in its place (caches, which check what they
-read, skip it). A full, over-quota or read-only
-disk is a one-line SpomError naming what was being written, and no temp file stays behind.
+read, skip it). A full, over-quota or read-only disk is a one-line SpomError naming what was
+being written, and no temp file stays behind.
 """
 
 from __future__ import annotations

@@ -174,8 +174,8 @@ class _EpisodeMaker:
 
 
 _WORKER: _EpisodeMaker | None = None
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 _STOP = None  # set by the parent when the build is interrupted
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def _worker_init(opts: _Options, stop, parent: int) -> None:
