@@ -14,16 +14,17 @@ loads: its layout is read from the shapes it recorded, in their order.
 from __future__ import annotations
 
 import json
+import math
 import re
 import shutil
 import tempfile
 from pathlib import Path
 
 import torch.nn as nn
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
-from spom.atomic import atomic_write_json, replace_dir
-from spom.errors import SpomError
+from spom.atomic import json_text, replace_dir, writing
+from spom.errors import SpomError, require
 from spom.representation.config import RepresentationConfig
 from spom.representation.layout import TokenLayout
 from spom.version import __version__
@@ -40,22 +41,32 @@ class PretrainedModel(nn.Module):
 
     config_class: type  # the decoder config dataclass, set by the subclass
     config: dict = {}
+    checkpoint: str | None = None  # the folder it was loaded from: it named the backbones, not the user
 
     def save_pretrained(self, folder, preset: dict, meta: dict) -> Path:
         """Write the checkpoint folder atomically (temp folder, then rename). preset: the
         Preset's dict; meta: backbones, dataset, temperature, threshold, metrics, history."""
         folder = Path(folder)
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
         rep = RepresentationConfig(**preset["representation"])
         config = {"format": FORMAT, "format_version": FORMAT_VERSION, "spom_version": __version__,
                   "preset": preset, "layout": self.layout.to_dict(),
                   "representations": rep.used(self.layout.fine_tuned), **meta}
-        # on the CPU: a checkpoint loads on any device
-        save_file({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}, str(tmp / "model.safetensors"))
-        atomic_write_json(tmp / "config.json", config)
-        (tmp / "README.md").write_text(model_card(config), encoding="utf-8")
-        replace_dir(tmp, folder)
+        text = json_text(config, folder / "config.json")
+        # on the CPU: a checkpoint loads on any device; as bytes, so a full disk is an OSError
+        weights = save({k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()})
+        tmp = folder.with_name(f".{folder.name}.tmp")  # one name: what a kill left is removed here next time
+        try:
+            with writing(folder):
+                if tmp.exists():
+                    shutil.rmtree(tmp)
+                tmp.mkdir(parents=True)
+                (tmp / "model.safetensors").write_bytes(weights)
+                (tmp / "config.json").write_text(text, encoding="utf-8")
+                (tmp / "README.md").write_text(model_card(config), encoding="utf-8")
+                replace_dir(tmp, folder)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         self.config = config
         return folder
 
@@ -85,8 +96,10 @@ class PretrainedModel(nn.Module):
         except SpomError as e:
             raise SpomError(f"{where}: {e}") from None
         from spom.backbones import create_backbone
+        from spom.backbones.registry import named_by_checkpoint
 
-        model = cls(decoder, layout, {n: create_backbone(n) for n in layout.fine_tuned})
+        with named_by_checkpoint(folder):
+            model = cls(decoder, layout, {n: create_backbone(n) for n in layout.fine_tuned})
         try:
             state = load_file(str(weights))
             if config["format_version"] == 1 and layout.fine_tuned:  # was FineTuned(decoder, nets)
@@ -95,6 +108,7 @@ class PretrainedModel(nn.Module):
         except Exception as e:  # safetensors and torch raise several types for bad files
             raise SpomError(f"{weights}: weights do not match the checkpoint config ({str(e).splitlines()[0]})") from None
         model.config = config
+        model.checkpoint = str(folder)
         return model.to(device).eval()
 
     def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
@@ -122,7 +136,52 @@ def read_config(folder: Path) -> dict:
         raise SpomError(f"{path}: checkpoint format version {config.get('format_version')} "
                         f"(written by spom {config.get('spom_version')}); this spom "
                         f"{__version__} reads versions {', '.join(map(str, READABLE))}")
+    try:
+        check_calibration(config)
+    except SpomError as e:
+        raise SpomError(f"{path}: {e}") from None
     return config
+
+
+def check_calibration(config: dict) -> None:
+    """The numbers a prediction is made from, checked once at load: a temperature of 0 would give
+    NaN, a negative one invert every probability, a threshold of 5 never say success."""
+    t = config.get("temperature", 1.0)
+    require(_finite(t) and t > 0, "temperature", "must be a finite number above 0", t)
+    if "threshold" in config:  # format 1
+        require(_probability(config["threshold"]), "threshold", "must be a number in [0, 1]", config["threshold"])
+    confirm = config.get("stream_confirm")
+    require(confirm is None or (isinstance(confirm, int) and not isinstance(confirm, bool) and confirm >= 1),
+            "stream_confirm", "must be an integer of at least 1", confirm)
+    points = config.get("operating_points", {})
+    require(isinstance(points, dict), "operating_points", "must be a table of operating points", points)
+    for name, pt in points.items():
+        require(isinstance(pt, dict), f"operating_points.{name}", "must be a table", pt)
+        if "unavailable" in pt:
+            continue
+        for key in ("threshold", "failure_at_most", "target"):
+            if key == "threshold" or pt.get(key) is not None:
+                require(_probability(pt.get(key)), f"operating_points.{name}.{key}", "must be a number in [0, 1]",
+                        pt.get(key))
+    v = config.get("validation")
+    if v is None:  # made before spom 0.3
+        return
+    require(isinstance(v, dict) and isinstance(v.get("p_success"), list) and isinstance(v.get("label"), list),
+            "validation", "must hold the lists 'p_success' and 'label'", v)
+    for p in v["p_success"]:
+        require(_probability(p), "validation.p_success", "must hold numbers in [0, 1]", p)
+    for y in v["label"]:
+        require(isinstance(y, bool), "validation.label", "must hold true / false", y)
+    require(len(v["p_success"]) == len(v["label"]), "validation",
+            f"must hold as many labels as scores ({len(v['p_success'])})", len(v["label"]))
+
+
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _probability(x) -> bool:
+    return _finite(x) and 0.0 <= x <= 1.0
 
 
 def resolve(path) -> Path:
