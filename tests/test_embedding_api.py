@@ -83,7 +83,7 @@ def test_everything_cached_needs_no_key_and_no_server(tmp_path, monkeypatch):
     monkeypatch.delenv("OPENAI_BASE_URL")  # the default would be api.openai.com, which needs a key
     cache = FeatureCache(tmp_path)
     again = encode_cached(create_backbone(f"openai-embed:{MODEL}"), texts, cache, progress=False)
-    assert cache.stats == {"hits": 5, "misses": 0, "corrupt": 0}
+    assert cache.stats == {"hits": 5, "misses": 0, "corrupt": 0, "reused": 0}
     assert all(np.array_equal(a["pooled"], b["pooled"]) for a, b in zip(first, again))
     with pytest.raises(SpomError, match="no API key; set OPENAI_EMBED_API_KEY or OPENAI_API_KEY"):
         encode_cached(create_backbone(f"openai-embed:{MODEL}"), ["an uncached text"], cache, progress=False)

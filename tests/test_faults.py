@@ -363,12 +363,12 @@ def test_a_cache_entry_not_of_the_backbones_outputs_is_recomputed(tmp_path, effn
         entry.unlink()
         (entry / "x").mkdir(parents=True)
     again = encode_cached(effnet, paths, cache, progress=False)
-    assert cache.stats == {"hits": 1, "misses": 0, "corrupt": 1}
+    assert cache.stats == {"hits": 1, "misses": 0, "corrupt": 1, "reused": 0}
     for a, b in zip(ref, again):
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     third = FeatureCache(tmp_path / "cache")  # the entry was overwritten with the right one
     encode_cached(effnet, paths, third, progress=False)
-    assert third.stats == {"hits": 2, "misses": 0, "corrupt": 0}
+    assert third.stats == {"hits": 2, "misses": 0, "corrupt": 0, "reused": 0}
 
 
 def _unwritable_below(monkeypatch, root, err):

@@ -43,10 +43,10 @@ def test_second_pass_is_all_cache_hits_and_identical(tmp_path, effnet):
     paths = _images(tmp_path, 5)
     cache = FeatureCache(tmp_path / "cache")
     first = encode_cached(effnet, paths + [paths[0]], cache, progress=False)
-    assert cache.stats == {"hits": 0, "misses": 5, "corrupt": 0}  # the duplicate is encoded once
+    assert cache.stats == {"hits": 0, "misses": 5, "corrupt": 0, "reused": 0}  # the duplicate is encoded once
     cache2 = FeatureCache(tmp_path / "cache")
     second = encode_cached(effnet, paths, cache2, progress=False)
-    assert cache2.stats == {"hits": 5, "misses": 0, "corrupt": 0}
+    assert cache2.stats == {"hits": 5, "misses": 0, "corrupt": 0, "reused": 0}
     for a, b in zip(first, second):
         assert np.array_equal(a["grid"], b["grid"]) and a["grid"].dtype == np.float16
 
@@ -76,10 +76,25 @@ def test_cache_key_depends_on_content_and_backbone(tmp_path):
     cache = FeatureCache(tmp_path / "c")
     cache.put("bb-a", "k", {"x": np.ones(3, np.float16)})
     assert cache.get("bb-b", "k") is None and cache.get("bb-a", "k")["x"].sum() == 3
-    with pytest.raises(SpomError, match="missing.png: cannot read image file"):
+    with pytest.raises(SpomError, match="missing.png: image file not found"):
         image_key(tmp_path / "missing.png")
 
 
 def test_unknown_backbone_is_a_clear_error():
     with pytest.raises(SpomError, match="unknown backbone 'nope'.*efficientnet-lite0"):
         create_backbone("nope")
+
+
+def test_an_empty_cache_counts_no_hits(synthetic_dataset, tmp_path, caplog):
+    """What one run wrote and read again is 'reused', not a hit: a first run says 0 cache hits."""
+    import logging
+
+    from conftest import tiny_preset
+    from spom.data.layout import read_dataset
+    from spom.experiment import train_run
+
+    with caplog.at_level(logging.INFO, logger="spom"):
+        train_run(read_dataset(synthetic_dataset), tmp_path / "run", tiny_preset(epochs=1), cache_dir=tmp_path / "c",
+                  progress=False)
+    line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("features:"))
+    assert line.startswith("features: 0 cache hits,") and "reused within this run" in line

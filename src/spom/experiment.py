@@ -70,8 +70,10 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                          preset.train.epochs, len(seeds)))
     tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress, pool=pool)
     log.info(f"device: {describe(pool.device, precision)}")
-    log.info(f"features: {cache.stats['hits']} cache hits, {cache.stats['misses']} computed"
-        + (f", {cache.stats['corrupt']} corrupt entries recomputed" if cache.stats["corrupt"] else ""))
+    st = cache.stats
+    log.info(f"features: {st['hits']} cache hits, {st['misses']} computed"
+             + (f", {st['reused']} reused within this run" if st["reused"] else "")
+             + (f", {st['corrupt']} corrupt entries recomputed" if st["corrupt"] else ""))
     if preset.representation.nr:
         missing = sum(t.narratives_missing for t in tables.values())
         log.info(f"narratives: {missing} of {2 * sum(len(t) for t in tables.values())} images have none "

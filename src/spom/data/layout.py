@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from spom.atomic import atomic_write_json, replace_dir
+from spom.atomic import atomic_write_json, replace_dir, writing
 from spom.data.episode import Episode
 from spom.data.images import check_image_file, image_error, is_image_file, save_jpeg
 from spom.data.io import read_json
@@ -188,7 +188,8 @@ class DatasetWriter:
         self.root = Path(root)
         self.link = link  # image files are symlinked instead of copied
         self.info: dict = existing_info(self.root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        with writing(self.root):
+            self.root.mkdir(parents=True, exist_ok=True)
         self.info_path = self.root / "info.json"
         self._pending = self.root / self.PENDING
         self._flushed_at = 0.0
@@ -237,20 +238,21 @@ class DatasetWriter:
         with open(self._pending, "a") as f:  # before anything is made: a kill leaves it noted
             f.write(f"{split}/{name}\n")
         tmp = self.root / split / f".tmp-{name}"
-        if tmp.exists():  # spom's own temp name: what an interrupted write of `name` left
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
         try:
-            _put_image(before, tmp / "0", self.link)
-            _put_image(after, tmp / "1", self.link)
-            if len(frames):
-                (tmp / "frames").mkdir()
-                for i, f in enumerate(frames):
-                    _put_image(f, tmp / "frames" / f"{i:03d}", self.link)
+            with writing(final):  # a full disk: one line naming the episode, no temp folder left
+                if tmp.exists():  # spom's own temp name: what an interrupted write of `name` left
+                    shutil.rmtree(tmp)
+                tmp.mkdir(parents=True)
+                _put_image(before, tmp / "0", self.link)
+                _put_image(after, tmp / "1", self.link)
+                if len(frames):
+                    (tmp / "frames").mkdir()
+                    for i, f in enumerate(frames):
+                        _put_image(f, tmp / "frames" / f"{i:03d}", self.link)
+                replace_dir(tmp, final)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        replace_dir(tmp, final)
         self.info[name] = {"description": instruction, "succeeded": label, **(extra or {})}
         if time.monotonic() - self._flushed_at > self.FLUSH_EVERY_S:
             self.flush()

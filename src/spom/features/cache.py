@@ -34,6 +34,9 @@ def _sha(*parts: bytes) -> str:
 def image_key(image) -> str:
     """sha256 of an image file's bytes, or of an array's / PIL image's RGB pixels and shape."""
     if isinstance(image, (str, Path)):
+        from spom.data.images import check_image_file
+
+        check_image_file(Path(image))  # a regular file under the size cap: never /dev/zero or a FIFO
         try:
             return _sha(Path(image).read_bytes())
         except OSError as e:
@@ -51,8 +54,11 @@ def text_key(text: str) -> str:
 class FeatureCache:
     def __init__(self, root):
         self.root = Path(root)
-        self.stats = {"hits": 0, "misses": 0, "corrupt": 0}
+        # reused: entries this run wrote itself and read again (a split's instructions, an image
+        # in two episodes), so "hits" counts only what an earlier run left
+        self.stats = {"hits": 0, "misses": 0, "corrupt": 0, "reused": 0}
         self._warned = False
+        self._written: set[Path] = set()
 
     def _path(self, backbone_id: str, key: str) -> Path:
         bb = hashlib.sha256(backbone_id.encode()).hexdigest()[:16]
@@ -82,7 +88,7 @@ class FeatureCache:
             except OSError:  # a read-only cache: the entry is recomputed all the same
                 pass
             return None
-        self.stats["hits"] += 1
+        self.stats["reused" if path in self._written else "hits"] += 1
         return arrays
 
     def put(self, backbone_id: str, key: str, arrays: dict[str, np.ndarray]) -> None:
@@ -92,6 +98,7 @@ class FeatureCache:
         try:
             # not fsynced: a torn entry fails its CRC or shape check and is recomputed
             atomic_write_bytes(self._path(backbone_id, key), buf.getvalue(), durable=False)
+            self._written.add(self._path(backbone_id, key))
         except (OSError, SpomError) as e:  # SpomError: a full or read-only disk (spom.atomic)
             if not self._warned:
                 log.warning(f"warning: feature cache {self.root} cannot be written ({e}); going on without "
