@@ -15,7 +15,7 @@ from spom.errors import SpomError
 from spom.evaluate import episode_report, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
 from spom.metrics import mcnemar, mean_std
-from spom.operating import STANDARD, choose, realised_table
+from spom.operating import STANDARD, chosen_table, realised_table
 from spom.presets import Preset
 from spom.representation.assemble import episode_features
 from spom.representation.pool import BackbonePool
@@ -158,13 +158,7 @@ def validation_scores(model, table, temperature: float, precision: str) -> dict:
 def operating_points(valid: dict) -> dict:
     """The standard operating points on these validation scores (for the model card and
     `GET /v1/model`); one that validation cannot reach keeps its reason."""
-    out = {}
-    for spec in STANDARD:
-        try:
-            out[spec] = choose(spec, valid["label"], valid["p_success"]).to_dict()
-        except SpomError as e:
-            out[spec] = {"name": spec, "unavailable": str(e)}
-    return out
+    return chosen_table(STANDARD, valid["label"], valid["p_success"])
 
 
 def choose_stream_confirm(model, pool, temperature: float, episodes, cache, precision: str, preset: Preset) -> dict:

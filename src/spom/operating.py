@@ -187,16 +187,21 @@ def realised(point: OperatingPoint, labels, probs) -> dict:
             "coverage": float(np.mean(covered)) if n else None}
 
 
-def realised_table(specs, valid_labels, valid_probs, labels, probs) -> dict:
-    """realised() for each spec chosen on validation; a target validation cannot reach is kept
-    with its reason instead of a figure."""
+def chosen_table(specs, valid_labels, valid_probs, apply=OperatingPoint.to_dict) -> dict:
+    """apply(point) for each spec chosen on validation; a target validation cannot reach is kept
+    with its reason instead."""
     out = {}
     for spec in specs:
         try:
-            out[spec] = realised(choose(spec, valid_labels, valid_probs), labels, probs)
+            out[spec] = apply(choose(spec, valid_labels, valid_probs))
         except SpomError as e:
             out[spec] = {"name": spec, "unavailable": str(e)}
     return out
+
+
+def realised_table(specs, valid_labels, valid_probs, labels, probs) -> dict:
+    """realised() on (labels, probs) of each spec chosen on validation (chosen_table)."""
+    return chosen_table(specs, valid_labels, valid_probs, lambda point: realised(point, labels, probs))
 
 
 def describe_realised(r: dict) -> str:
