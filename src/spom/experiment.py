@@ -14,10 +14,11 @@ from spom.data.layout import Dataset, fingerprint
 from spom.errors import SpomError
 from spom.evaluate import episode_report, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
+from spom.features.store import choose_store
 from spom.metrics import mcnemar, mean_std
 from spom.operating import STANDARD, chosen_table, realised_table
 from spom.presets import Preset
-from spom.representation.assemble import episode_features
+from spom.representation.assemble import episode_features, estimated_bytes
 from spom.representation.pool import BackbonePool
 from spom.runlog import EpochLog, log
 from spom.train import fit, predict_logits, probs_from_logits
@@ -38,10 +39,15 @@ def resolve_representation(preset: Preset, ds: Dataset) -> Preset:
 
 
 def load_tables(ds: Dataset, preset: Preset, cache_dir, splits=("train", "valid", "test"), progress=True,
-                pool: BackbonePool | None = None):
+                pool: BackbonePool | None = None, features_in: str = "auto"):
+    """Every split's FeatureTable, in memory or in the feature store under the cache (features_in:
+    auto, memory or disk; spom.features.store)."""
     pool = pool or BackbonePool(preset.representation, preset.train.unfreeze)
     cache = FeatureCache(cache_dir)
-    tables = {s: episode_features(pool, ds.split(s), cache, progress) for s in splits if s in ds.splits}
+    splits = [s for s in splits if s in ds.splits]
+    store = choose_store(features_in, estimated_bytes(pool, sum(len(ds.split(s)) for s in splits)),
+                         cache.root / "tables")
+    tables = {s: episode_features(pool, ds.split(s), cache, progress, store) for s in splits}
     return tables, pool, cache
 
 
@@ -53,9 +59,11 @@ def cost_warning(names: list[str], n_train: int, n_valid: int, epochs: int, seed
 
 
 def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrastive",), cache_dir=None,
-              progress: bool = True, device="cpu", precision: str = "fp32", log_to=()) -> dict:
+              progress: bool = True, device="cpu", precision: str = "fp32", log_to=(),
+              features_in: str = "auto") -> dict:
     """Train every (variant, seed) on `device` at `precision`; log_to: extra epoch sinks
-    ("tensorboard") besides RUN/metrics.jsonl."""
+    ("tensorboard") besides RUN/metrics.jsonl; features_in: where the feature tables live
+    (auto, memory, disk: load_tables)."""
     out = Path(out)
     for required in ("train", "valid"):  # say so before any work
         unlabelled = [e.id for e in ds.split(required) if e.label is None]
@@ -68,7 +76,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
         pool.check_fine_tunable()
         log.warning(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
                          preset.train.epochs, len(seeds)))
-    tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress, pool=pool)
+    tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress, pool=pool, features_in=features_in)
     log.info(f"device: {describe(pool.device, precision)}")
     st = cache.stats
     log.info(f"features: {st['hits']} cache hits, {st['misses']} computed"

@@ -9,10 +9,11 @@ from spom.backbones.registry import named_by_checkpoint
 from spom.device import describe
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
+from spom.features.store import choose_store
 from spom.model.repformer import LambdaRepformer
 from spom.operating import DEFAULT, OperatingPoint, choose
 from spom.presets import Preset
-from spom.representation.assemble import build_features, episode_features
+from spom.representation.assemble import build_features, episode_features, estimated_bytes
 from spom.representation.pool import BackbonePool
 from spom.train import predict_logits, probs_from_logits
 
@@ -114,9 +115,15 @@ class Predictor:
 
         return FrameStream(self, instruction, before, confirm, threshold, narrative_before)
 
-    def predict_episodes(self, episodes, cache: FeatureCache | None = None, progress: bool = True) -> np.ndarray:
+    def predict_episodes(self, episodes, cache: FeatureCache | None = None, progress: bool = True,
+                         features_in: str = "memory") -> np.ndarray:
+        """P(success) of each episode; features_in "disk" / "auto" keeps the features in the feature
+        store under the cache (bounded memory for a large split: spom.features.store)."""
+        store = None
+        if cache is not None:
+            store = choose_store(features_in, estimated_bytes(self.pool, len(episodes)), cache.root / "tables")
         with torch.inference_mode():
-            return self._probs(episode_features(self.pool, episodes, cache, progress))
+            return self._probs(episode_features(self.pool, episodes, cache, progress, store))
 
     def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
         return self.model.push_to_hub(repo_id, private, token)

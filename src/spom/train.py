@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from spom.device import autocast, resolve_device
 from spom.errors import SpomError, require
+from spom.features.extract import prefetched
 from spom.model.repformer import DecoderConfig, LambdaRepformer
 from spom.representation.assemble import FeatureTable
 from spom.representation.pool import BackbonePool
@@ -148,6 +149,27 @@ def make_model(decoder: DecoderConfig, table: FeatureTable, pool: BackbonePool |
     return LambdaRepformer(decoder, table.layout, backbones)
 
 
+def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generator, candidates) -> list:
+    """One epoch's batches in training order: (sample indices, instruction indices), targets. A
+    fraction cfg.swap_augment of the successes get one of their swap candidates' instructions
+    and the label failure."""
+    order = torch.from_numpy(rng.permutation(len(train)))
+    out = []
+    for start in range(0, len(order), cfg.batch_size):
+        idx = order[start:start + cfg.batch_size]
+        if len(idx) < 2:  # BatchNorm needs two samples
+            continue
+        instr = train.instr_idx[idx].clone()
+        target = train.labels[idx].clone()
+        if candidates is not None:
+            for j, i in enumerate(idx.tolist()):
+                if target[j] == 1 and candidates[i] and rng.random() < cfg.swap_augment:
+                    instr[j] = candidates[i][rng.integers(len(candidates[i]))]
+                    target[j] = 0
+        out.append(((idx, instr), target))
+    return out
+
+
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
         train_tasks: list[str | None], progress: bool = True, desc: str = "train",
         pool: BackbonePool | None = None, device="cpu", precision: str = "fp32",
@@ -170,7 +192,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     s = cfg.swap_augment
     counts = torch.tensor([n_neg + s * n_pos, (1 - s) * n_pos]).clamp(min=1.0)
     weights = (counts.sum() / counts).to(device)
-    candidates = swap_candidates(train, train_tasks) if s > 0 else None
+    candidates = swap_candidates(train, train_tasks) if cfg.swap_augment > 0 else None
     best = {"valid_accuracy": -1.0, "epoch": -1}
     best_state = None
     history = []
@@ -178,21 +200,12 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     for epoch in bar:
         started = time.perf_counter()
         model.train()
-        order = torch.from_numpy(rng.permutation(len(train)))
         total = 0.0
-        for start in range(0, len(order), cfg.batch_size):
-            idx = order[start:start + cfg.batch_size]
-            if len(idx) < 2:  # BatchNorm needs two samples
-                continue
-            instr = train.instr_idx[idx].clone()
-            target = y[idx].clone()
-            if candidates is not None:
-                for j, i in enumerate(idx.tolist()):
-                    if target[j] == 1 and candidates[i] and rng.random() < s:
-                        instr[j] = candidates[i][rng.integers(len(candidates[i]))]
-                        target[j] = 0
+        # The next batch's features are read (from the feature store: disk) while this one trains.
+        for ((idx, _), target), inputs in prefetched(epoch_batches(train, cfg, rng, candidates),
+                                                     lambda b: train.batch(*b[0])):
             with autocast(device, precision):
-                logits = model(*on_device(train.batch(idx, instr), device))
+                logits = model(*on_device(inputs, device))
                 loss = F.cross_entropy(logits.float(), target.to(device), weight=weights)
             opt.zero_grad()
             scaler.scale(loss).backward()

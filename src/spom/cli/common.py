@@ -29,6 +29,14 @@ def runtime_args(q, precision: bool = True) -> None:
                         "cgroup quota, less the cores other processes keep busy)")
 
 
+def features_in_arg(q) -> None:
+    q.add_argument("--features-in", default="auto", choices=["auto", "memory", "disk"],
+                   help="where a split's features live while the model reads them: memory, disk (the feature "
+                        "store under --cache, read batch by batch: bounded memory at any dataset size) or "
+                        "auto (disk when memory would take over a quarter of what is available) "
+                        "(default: %(default)s)")
+
+
 def operating_point_arg(q) -> None:
     q.add_argument("--operating-point", default="default", metavar="NAME",
                    help="how P(success) becomes a decision, chosen on the checkpoint's validation scores: "

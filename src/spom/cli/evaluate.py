@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from spom.cli.common import (at_least, cache_dir, checkpoint_inputs, dataset_args, operating_point_arg,
-                             output_file, read_data, refuse_overwriting_inputs, runtime_args)
+from spom.cli.common import (at_least, cache_dir, checkpoint_inputs, dataset_args, features_in_arg,
+                             operating_point_arg, output_file, read_data, refuse_overwriting_inputs, runtime_args)
 from spom.errors import SpomError
 
 
@@ -23,6 +23,7 @@ def register(sub) -> None:
                     help="with --video: consecutive frames for the alarm (default: the checkpoint's "
                          "stream_confirm, else 2)")
     operating_point_arg(ev)
+    features_in_arg(ev)
     runtime_args(ev)
     ev.set_defaults(func=run)
 
@@ -50,7 +51,7 @@ def run(a) -> None:
         raise SpomError(f"{a.data}: episode {unlabelled[0]} has no label ('succeeded' is null); "
                         "use --no-labels to only predict")
     cache = FeatureCache(cache_dir(a))
-    probs = pred.predict_episodes(episodes, cache)
+    probs = pred.predict_episodes(episodes, cache, features_in=a.features_in)
     extra = {"representations": pred.representations, "checkpoint": str(a.checkpoint),
              "data": str(a.data), "split": a.split, "device": pred.device}
     if a.no_labels:

@@ -10,7 +10,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from spom.cli.common import cache_dir, dataset_args, read_data, refuse_overwriting_inputs, runtime_args, split_csv
+from spom.cli.common import cache_dir, dataset_args, features_in_arg, read_data, refuse_overwriting_inputs, runtime_args, split_csv
 from spom.errors import SpomError
 
 # flag → the config field it sets (the same as --set field=value)
@@ -26,6 +26,7 @@ def register(sub) -> None:
     runtime_args(tr)
     tr.add_argument("--log-to", nargs="+", default=[], choices=["tensorboard"],
                     help="also write every epoch's metrics there (RUN/metrics.jsonl is always written)")
+    features_in_arg(tr)
     tr.add_argument("--seeds", type=int, nargs="+", default=[0],
                     help="one model per seed; the best on validation is kept (default: %(default)s)")
     tr.add_argument("--slots", default=None, help="ablation: keep only these of sr,ar,nr (e.g. sr,ar)")
@@ -82,7 +83,7 @@ def run(a) -> None:
     device = resolve_device(a.device)  # a missing device is an error before any work
     ds = read_data(a)
     summary = train_run(ds, a.out, preset, seeds=a.seeds, cache_dir=cache_dir(a), device=device,
-                        precision=a.precision, log_to=a.log_to)
+                        precision=a.precision, log_to=a.log_to, features_in=a.features_in)
     m = summary["models"]["contrastive"]
     line = f"valid accuracy {format_mean_std(m['valid_accuracy'])}"
     if "test_accuracy" in m:

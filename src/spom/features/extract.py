@@ -44,7 +44,7 @@ def stored_shapes(backbone: Backbone) -> dict[str, tuple]:
     return shapes
 
 
-def _prefetched(chunks: list, load):
+def prefetched(chunks: list, load):
     """(chunk, load(chunk)) in order, the next chunk loading in a thread meanwhile."""
     if not chunks:
         return
@@ -85,7 +85,7 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
 
     bar = tqdm(total=len(pending), desc=desc or f"features {backbone.id.split('@')[0]}",
                unit="item", disable=None if progress and pending else True, leave=False)
-    for chunk, batch in _prefetched(chunks, load):
+    for chunk, batch in prefetched(chunks, load):
         with autocast(backbone.device, precision):
             out = {name: t.cpu() for name, t in backbone.run(batch).items()}
         for j, (key, _) in enumerate(chunk):

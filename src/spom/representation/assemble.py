@@ -19,16 +19,23 @@ from tqdm.auto import tqdm
 
 from spom.data.images import load_rgb
 from spom.errors import SpomError
-from spom.features.cache import FeatureCache
-from spom.features.extract import encode_cached
+from spom.features.cache import FeatureCache, image_key
+from spom.features.extract import cache_id, encode_cached
+from spom.features.store import FeatureStore, table_key
 from spom.representation.config import split_source
 from spom.representation.layout import TokenLayout, pixel_key, pooled_tokens, slot_key, slot_tensor
 from spom.representation.pool import BackbonePool
 
 
+# Samples assembled at a time into the feature store: the memory a store build needs.
+STORE_CHUNK = 128
+
+
 @dataclass
 class FeatureTable:
-    before: dict[str, torch.Tensor]  # slot key → N×T×D, or pixel_key(backbone) → N×C×H×W
+    # slot key → N×T×D, or pixel_key(backbone) → N×C×H×W; a tensor, or a StoredArray (on disk,
+    # read by row: features/store.py)
+    before: dict[str, torch.Tensor]
     after: dict[str, torch.Tensor]
     texts: dict[str, torch.Tensor]  # language source → U×T×D
     text_mask: torch.Tensor  # U×(sum of language tokens), True = real token
@@ -155,25 +162,57 @@ def _layout(pool: BackbonePool, before: dict, texts: dict) -> TokenLayout:
     return TokenLayout.build(pool.rep, shape_of, pool.fine_tuned)
 
 
+def _side(pool: BackbonePool, images: list, nr_texts: list | None, cache, progress, desc) -> dict[str, torch.Tensor]:
+    """One side's (before or after) image slots of these samples, in memory."""
+    out = image_slots(pool, images, cache, progress, desc)
+    if pool.rep.nr:
+        out.update(_nr_slots(pool, nr_texts, cache, progress))
+    return out
+
+
+def _stored_side(pool: BackbonePool, images: list, nr_texts: list | None, cache, store: FeatureStore,
+                 progress, desc) -> dict:
+    """One side's slots from the feature store: its table found again when nothing it depends on
+    changed, else assembled chunk by chunk into a new one (memory: one chunk)."""
+    rep = pool.rep
+    key = table_key({"backbones": {n: cache_id(pool.get(n), pool.precision) for n in
+                                   rep.image_backbones() + (rep.text_backbones() if rep.nr else [])},
+                     "representation": {"image": rep.image_sources(), "nr": rep.nr, "grid_pool": rep.grid_pool},
+                     "fine_tuned": sorted(pool.fine_tuned),
+                     "images": [image_key(im) for im in images], "narratives": nr_texts})
+    table = store.open(key)
+    if table is not None:
+        return table
+    starts = range(0, len(images), STORE_CHUNK)
+    bar = tqdm(starts, desc=f"{desc} features → store", unit="chunk", disable=None if progress else True, leave=False)
+    chunks = (_side(pool, images[i:i + STORE_CHUNK], nr_texts and nr_texts[i:i + STORE_CHUNK], cache, False, desc)
+              for i in bar)
+    return store.write(key, len(images), chunks)
+
+
 def build_features(pool: BackbonePool, instructions: list[str], befores: list, afters: list,
                    labels: list | None = None, narratives: list[tuple[str | None, str | None]] | None = None,
                    cache: FeatureCache | None = None, progress: bool = True,
-                   missing_ok: bool = False) -> FeatureTable:
+                   missing_ok: bool = False, store: FeatureStore | None = None) -> FeatureTable:
     """befores/afters: image paths, PIL images or arrays. narratives: (before, after) texts per
     sample, needed when the representation has NR sources and no narrator; missing_ok: a None
-    text is a recorded narrator failure (zero NR features), not an error."""
+    text is a recorded narrator failure (zero NR features), not an error. store: keep the image
+    slots on disk there (features/store.py) instead of in memory."""
     rep = pool.rep
     for i, text in enumerate(instructions):
         if not isinstance(text, str) or not text.strip():
             raise SpomError(f"instruction {i}: empty or whitespace-only instruction")
-    before = image_slots(pool, befores, cache, progress, "before")
-    after = image_slots(pool, afters, cache, progress, "after")
+    tb = ta = None
     missing = 0
     if rep.nr:
         tb, ta = _narratives(pool, instructions, befores, afters, narratives, cache, progress, missing_ok)
         missing = sum(t is None for t in tb + ta)
-        before.update(_nr_slots(pool, tb, cache, progress))
-        after.update(_nr_slots(pool, ta, cache, progress))
+    if store is None:
+        before = _side(pool, befores, tb, cache, progress, "before")
+        after = _side(pool, afters, ta, cache, progress, "after")
+    else:
+        before = _stored_side(pool, befores, tb, cache, store, progress, "before")
+        after = _stored_side(pool, afters, ta, cache, store, progress, "after")
     distinct = list(dict.fromkeys(instructions))
     index = {t: i for i, t in enumerate(distinct)}
     texts, mask = _text_sources(pool, distinct, rep.language, cache, progress)
@@ -183,7 +222,21 @@ def build_features(pool: BackbonePool, instructions: list[str], befores: list, a
                         _layout(pool, before, texts), missing)
 
 
-def episode_features(pool: BackbonePool, episodes, cache=None, progress=True) -> FeatureTable:
+def estimated_bytes(pool: BackbonePool, n: int) -> int:
+    """Memory an in-memory table of n samples takes for its image slots (before and after), from
+    the backbones' declared output sizes (an unknown width counted as 1024)."""
+    rep, per_image = pool.rep, 0
+    for src in rep.image_sources() + rep.nr:
+        name, output = split_source(src)
+        if name in pool.fine_tuned:
+            per_image += 3 * 224 * 224 * 2  # float16 pixels
+            continue
+        tokens, dim = pool.get(name).outputs[output]
+        per_image += pooled_tokens(tokens, output, rep.grid_pool) * (dim or 1024) * 4
+    return 2 * n * per_image
+
+
+def episode_features(pool: BackbonePool, episodes, cache=None, progress=True, store=None) -> FeatureTable:
     """With NR and no narrator, every episode must carry both narrative fields; a null one is a
     narrator failure recorded by `spom narrate` (narrative missing). A configured narrator
     narrates every image itself (cached), so train and predict see the same narrator's text."""
@@ -197,4 +250,4 @@ def episode_features(pool: BackbonePool, episodes, cache=None, progress=True) ->
     labels = [e.label for e in episodes]
     return build_features(pool, [e.instruction for e in episodes], [e.before for e in episodes],
                           [e.after for e in episodes], None if None in labels else labels,
-                          narratives, cache, progress, missing_ok=True)
+                          narratives, cache, progress, missing_ok=True, store=store)
