@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from spom.distributed import from_env, main_first
 from spom.atomic import atomic_write_json, copy_dir, writing
-from spom.device import describe
+from spom.device import describe, resolve_device
 from spom.data.layout import Dataset, fingerprint
 from spom.errors import SpomError
 from spom.evaluate import episode_report, save_report, swap_accuracy
@@ -21,7 +22,8 @@ from spom.presets import Preset
 from spom.representation.assemble import episode_features, estimated_bytes
 from spom.representation.pool import BackbonePool
 from spom.runlog import EpochLog, log
-from spom.train import fit, predict_logits, probs_from_logits
+from spom.seeds import check_parallel, trained
+from spom.train import predict_logits, probs_from_logits
 
 THRESHOLD = 0.5
 VARIANT_NAMES = {"contrastive": "λ-Repformer", "after_only": "instruction+after",
@@ -60,10 +62,11 @@ def cost_warning(names: list[str], n_train: int, n_valid: int, epochs: int, seed
 
 def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrastive",), cache_dir=None,
               progress: bool = True, device="cpu", precision: str = "fp32", log_to=(),
-              features_in: str = "auto") -> dict:
+              features_in: str = "auto", parallel_seeds: bool = False) -> dict:
     """Train every (variant, seed) on `device` at `precision`; log_to: extra epoch sinks
     ("tensorboard") besides RUN/metrics.jsonl; features_in: where the feature tables live
-    (auto, memory, disk: load_tables)."""
+    (auto, memory, disk: load_tables); parallel_seeds: the seeds side by side (spom.seeds).
+    Under torchrun, each model is trained by all the processes together (spom.distributed)."""
     out = Path(out)
     for required in ("train", "valid"):  # say so before any work
         unlabelled = [e.id for e in ds.split(required) if e.label is None]
@@ -71,13 +74,34 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             raise SpomError(f"{ds.root}: {required} episode {unlabelled[0]} has no label "
                             "('succeeded' is null); unlabelled data serves predict and eval --no-labels")
     preset = resolve_representation(preset, ds)
+    group = from_env(resolve_device(device))  # under torchrun: one of several processes
+    if group is not None:
+        device = group.device
+    if parallel_seeds:  # said before any work
+        check_parallel(preset.train, group)
     pool = BackbonePool(preset.representation, preset.train.unfreeze, device=device, precision=precision)
     if preset.train.unfreeze:
         pool.check_fine_tunable()
         log.warning(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
                          preset.train.epochs, len(seeds)))
-    tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress, pool=pool, features_in=features_in)
-    log.info(f"device: {describe(pool.device, precision)}")
+    with main_first(group):
+        tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress and (group is None or group.main),
+                                          pool=pool, features_in=features_in)
+    train_tasks = [e.task for e in ds.split("train")]
+
+    def models(variant, on_epoch=None):  # (seed, model, history) of each seed, in order
+        return trained(dataclasses.replace(preset.decoder, variant=variant), preset.train, tables["train"],
+                       tables["valid"], train_tasks, seeds, parallel=parallel_seeds, device=pool.device,
+                       desc=VARIANT_NAMES[variant], pool=pool, precision=precision, group=group,
+                       progress=progress and (group is None or group.main), on_epoch=on_epoch)
+
+    if group is not None and not group.main:  # the same models, in the same order; process 0 writes
+        for variant in variants:
+            for _ in models(variant):
+                pass
+        return {}
+    log.info(f"device: {describe(pool.device, precision)}"
+             + (f" × {group.world} processes (torchrun)" if group is not None else ""))
     st = cache.stats
     log.info(f"features: {st['hits']} cache hits, {st['misses']} computed"
              + (f", {st['reused']} reused within this run" if st["reused"] else "")
@@ -86,12 +110,12 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
         missing = sum(t.narratives_missing for t in tables.values())
         log.info(f"narratives: {missing} of {2 * sum(len(t) for t in tables.values())} images have none "
             "(narrative missing: zero NR features)")
-    train_tasks = [e.task for e in ds.split("train")]
     test_eps = ds.splits.get("test")
     meta_base = {"backbones": pool.ids(),
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
     summary = {"preset": preset.name, "representations": preset.representation.used(preset.train.unfreeze),
-               "device": describe(pool.device, precision), "seeds": list(seeds), "models": {}}
+               "device": describe(pool.device, precision), "processes": 1 if group is None else group.world,
+               "seeds": list(seeds), "models": {}}
     with writing(out / "metrics.jsonl"):
         epochs = EpochLog(out, log_to)
     try:
@@ -101,11 +125,8 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             vpreset = dataclasses.replace(preset, decoder=decoder)
             vdir = out if variant == "contrastive" else out / variant
             runs = []
-            for seed in seeds:
+            for seed, model, hist in models(variant, lambda seed, variant=variant: _logged(epochs, variant, seed)):
                 tcfg = dataclasses.replace(preset.train, seed=seed)
-                model, hist = fit(decoder, tcfg, tables["train"], tables["valid"], train_tasks, progress,
-                                  desc=f"{VARIANT_NAMES[variant]} seed {seed}", pool=pool, device=pool.device,
-                                  precision=precision, on_epoch=_logged(epochs, variant, seed))
                 run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
                        "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
                 valid = validation_scores(model, tables["valid"], hist["temperature"], precision)

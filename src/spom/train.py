@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from spom.distributed import sum_gradients, total_over_processes, whole_batch_norm
 from spom.device import autocast, resolve_device
 from spom.errors import SpomError, require
 from spom.features.extract import prefetched
@@ -173,15 +174,18 @@ def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generato
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
         train_tasks: list[str | None], progress: bool = True, desc: str = "train",
         pool: BackbonePool | None = None, device="cpu", precision: str = "fp32",
-        on_epoch=None) -> tuple[LambdaRepformer, dict]:
+        on_epoch=None, group=None) -> tuple[LambdaRepformer, dict]:
     """Train one model on `device` at `precision`; returns the best-validation-accuracy model
     and its history. With fine-tuned backbones, the tables hold their pixels and the pool
-    supplies the backbones. on_epoch(record) is called after every epoch (metrics.jsonl)."""
+    supplies the backbones. on_epoch(record) is called after every epoch (metrics.jsonl).
+    group: this process's spom.distributed.Group when several train the model together."""
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     device = resolve_device(device)
     model = make_model(decoder, train, pool).to(device)  # initialised on the CPU: the same weights anywhere
+    if group is not None:
+        whole_batch_norm(model)
     opt = make_optimizer(model, cfg)
     # fp16 gradients underflow without loss scaling; bf16 and fp32 need none.
     scaler = torch.amp.GradScaler(device.type, enabled=precision == "fp16")
@@ -202,16 +206,28 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
         model.train()
         total = 0.0
         # The next batch's features are read (from the feature store: disk) while this one trains.
-        for ((idx, _), target), inputs in prefetched(epoch_batches(train, cfg, rng, candidates),
-                                                     lambda b: train.batch(*b[0])):
+        batches = epoch_batches(train, cfg, rng, candidates)
+        if group is not None:  # this process's slice of each batch (every slice non-empty)
+            batches = [((idx[group.share(len(idx))], instr[group.share(len(idx))]), (target, group.share(len(idx))))
+                       for (idx, instr), target in batches if len(idx) >= group.world]
+        for ((idx, _), target), inputs in prefetched(batches, lambda b: train.batch(*b[0])):
             with autocast(device, precision):
                 logits = model(*on_device(inputs, device))
-                loss = F.cross_entropy(logits.float(), target.to(device), weight=weights)
+                if group is None:
+                    loss = F.cross_entropy(logits.float(), target.to(device), weight=weights)
+                else:  # the whole batch's weighted mean: this slice's weighted sum over all weights
+                    whole, mine = target[0].to(device), target[1]
+                    loss = F.cross_entropy(logits.float(), whole[mine], weight=weights, reduction="sum") \
+                        / weights[whole].sum()
             opt.zero_grad()
             scaler.scale(loss).backward()
+            if group is not None:
+                sum_gradients(model)
             scaler.step(opt)
             scaler.update()
-            total += loss.item() * len(idx)
+            total += loss.item() * (len(idx) if group is None else len(target[0]))
+        if group is not None:
+            total = total_over_processes(total, device)
         if not math.isfinite(total):  # the weights are NaN from here on: nothing left to select
             raise SpomError(f"{desc}: training diverged (loss {total / len(train)} in epoch {epoch}); "
                             f"lower train.lr (now {cfg.lr})")

@@ -29,6 +29,9 @@ def register(sub) -> None:
     features_in_arg(tr)
     tr.add_argument("--seeds", type=int, nargs="+", default=[0],
                     help="one model per seed; the best on validation is kept (default: %(default)s)")
+    tr.add_argument("--parallel-seeds", action="store_true",
+                    help="train the seeds side by side: a worker process per CUDA device, or per CPU thread "
+                         "(--threads); the same models as one after another")
     tr.add_argument("--slots", default=None, help="ablation: keep only these of sr,ar,nr (e.g. sr,ar)")
     tr.add_argument("--sr", default=None, help="ablation: the SR sources, e.g. clip-rn101:grid,vit-b16-in21k:cls")
     tr.add_argument("--unfreeze", nargs="*", default=None, metavar="BACKBONE",
@@ -83,7 +86,10 @@ def run(a) -> None:
     device = resolve_device(a.device)  # a missing device is an error before any work
     ds = read_data(a)
     summary = train_run(ds, a.out, preset, seeds=a.seeds, cache_dir=cache_dir(a), device=device,
-                        precision=a.precision, log_to=a.log_to, features_in=a.features_in)
+                        precision=a.precision, log_to=a.log_to, features_in=a.features_in,
+                        parallel_seeds=a.parallel_seeds)
+    if not summary:  # a torchrun process other than the first: that one reports
+        return
     m = summary["models"]["contrastive"]
     line = f"valid accuracy {format_mean_std(m['valid_accuracy'])}"
     if "test_accuracy" in m:

@@ -80,6 +80,9 @@ class StoredArray:
             start = end
         return torch.from_numpy(out).to(self._as)
 
+    def __getstate__(self):  # to another process: by path; it opens the file itself
+        return {**self.__dict__, "_fd": None, "_pid": None}
+
     def __del__(self):
         if self._fd is not None and self._pid == os.getpid():
             os.close(self._fd)
