@@ -20,7 +20,7 @@ the largest share of an epoch the store can ever add to, so its time ratio to th
 table is an upper bound for the paper's decoder (25 s a step at batch 32 on this CPU:
 bench_training.py).
 
-    python benchmarks/bench_scale.py [--quick] [--sizes 1000 4000 13915]
+    python benchmarks/bench_scale.py [--quick] [--sizes 1000 4000 13915] [--repeats R]
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import report
+from _common import median, report
 
 PAPER_IMAGE = {"vit:cls": (1, 768), "dinov2:cls": (1, 1024), "clip:grid": (196, 1024), "clip:pooled": (1, 512),
                "nr:text-embedding-3-large": (1, 3072), "nr:bert:pooler": (1, 768)}
@@ -128,6 +128,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="tiny sizes, only to check the script runs")
     p.add_argument("--sizes", type=int, nargs="+", default=[1000, 4000, 13915], help="episode counts")
+    p.add_argument("--repeats", type=int, default=1, help="runs of each measurement, interleaved (default 1)")
     p.add_argument("--child", choices=["build", "train", "eval"], help=argparse.SUPPRESS)
     p.add_argument("--store", help=argparse.SUPPRESS)
     p.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -146,12 +147,18 @@ def main():
         with tempfile.TemporaryDirectory(prefix="spom-bench-scale-", dir=os.environ.get("SPOM_BENCH_TMP")) as tmp:
             store = Path(tmp) / "tables"
             r = {"build": measure("build", store, n)}
-            for kind in ("train", "eval"):
-                r[f"{kind}_disk"] = measure(kind, store, n, "disk")
             fits = n * per_episode < (available_memory() or 0) / 3
-            if fits:
-                for kind in ("train", "eval"):
-                    r[f"{kind}_memory"] = measure(kind, store, n, "memory")
+            wheres = ("disk", "memory") if fits else ("disk",)
+            for kind in ("train", "eval"):  # store and memory interleaved, repeated: medians
+                runs = {w: [] for w in wheres}
+                for _ in range(args.repeats):
+                    for w in wheres:
+                        runs[w].append(measure(kind, store, n, w))
+                for w, rs in runs.items():
+                    r[f"{kind}_{w}"] = {"seconds": median([x["seconds"] for x in rs]),
+                                        "peak_rss_mb": max(x["peak_rss_mb"] for x in rs), "runs": rs}
+                if fits:
+                    r[f"{kind}_ratio"] = median([d["seconds"] / m["seconds"] for d, m in zip(runs["disk"], runs["memory"])])
             results[n] = r
         rows += [(f"{n}: store size (GB)", r["build"]["bytes"] / 1e9),
                  (f"{n}: store build (s)", r["build"]["seconds"]),
@@ -163,7 +170,7 @@ def main():
             rows += [(f"{n}: train epoch, memory: peak RSS (MB)", r["train_memory"]["peak_rss_mb"]),
                      (f"{n}: eval, memory: peak RSS (MB)", r["eval_memory"]["peak_rss_mb"]),
                      (f"{n}: train epoch, memory (s)", r["train_memory"]["seconds"]),
-                     (f"{n}: epoch store / memory", r["train_disk"]["seconds"] / r["train_memory"]["seconds"])]
+                     (f"{n}: epoch store / memory (median ratio)", r["train_ratio"])]
         else:
             rows.append((f"{n}: in-memory table", "does not fit"))
     lo, hi = sizes[0], sizes[-1]

@@ -101,3 +101,48 @@ def test_narratives_in_the_data_fill_the_nr_slot(tmp_path):
     assert 0.0 <= p <= 1.0
     with pytest.raises(SpomError, match="narrative"):
         pred.predict(ep.instruction, ep.before, ep.after)
+
+
+def test_instruction_sensitivity_in_train_and_eval_reports(trained_run, synthetic_dataset, tmp_path, capsys):
+    """A model that reads the instruction loses P(success) when a success is asked with the other
+    task's instruction; the instruction-only variant cannot tell which image, the after-only
+    one ignores nothing, and a model blind to the instruction scores exactly 0."""
+    import json
+
+    import torch
+
+    from conftest import run
+    from spom.data.layout import read_dataset
+    from spom.evaluate import instruction_sensitivity
+    from spom.predict import Predictor
+
+    report = json.loads((trained_run / "train_report.json").read_text())
+    sens = report["models"]["contrastive"]["selected_test"]["instruction_sensitivity"]
+    assert sens["n"] == sum(e.label for e in read_dataset(synthetic_dataset).split("test"))
+    assert 0 <= sens["flip_rate"] <= 1 and -1 <= sens["mean_drop"] <= 1
+    assert set(report["models"]["contrastive"]["test_instruction_sensitivity"]) == {"mean_drop", "flip_rate"}
+    code, out, err = run(capsys, "eval", "--checkpoint", trained_run, "--data", synthetic_dataset,
+                         "--cache", tmp_path / "cache", "--report", tmp_path / "r.json")
+    assert code == 0, err
+    assert "instruction sensitivity: P(success) drops by" in out
+    evaluated = json.loads((tmp_path / "r.json").read_text())["instruction_sensitivity"]
+    assert evaluated["n"] == sens["n"]
+    # the same model with every instruction's tokens zeroed (and unmasked): blind to the instruction
+    pred = Predictor.load(trained_run / "checkpoint", device="cpu")
+    episodes = read_dataset(synthetic_dataset).split("test")
+    table = pred.episode_table(episodes, progress=False)
+    for k in table.texts:
+        table.texts[k] = torch.zeros_like(table.texts[k])
+    table.text_mask = torch.ones_like(table.text_mask)
+    blind = pred.instruction_sensitivity(table, episodes)
+    assert blind["mean_drop"] == 0.0 and blind["flip_rate"] == float(
+        (pred.probs(table)[[i for i, e in enumerate(episodes) if e.label]] < pred.threshold).mean())
+    unlabelled = instruction_sensitivity(pred.model, dataclasses_replace_labels(table), [None] * len(episodes),
+                                         1.0, 0.5)
+    assert unlabelled["n"] == 0 and unlabelled["reason"] == "no labels"
+
+
+def dataclasses_replace_labels(table):
+    import dataclasses
+
+    return dataclasses.replace(table, labels=None)

@@ -46,6 +46,11 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
               f"swap accuracy {_fmt(entry.get('test_swap_accuracy'))}")
     main = summary["models"]["contrastive"]
     print(f"instruction-swap accuracy (λ-Repformer): {_fmt(main.get('test_swap_accuracy'))}")
+    print("instruction sensitivity (each successful test episode asked again with another task's instruction):")
+    for entry in summary["models"].values():
+        sens = entry.get("test_instruction_sensitivity")
+        print(f"  {entry['name']:<18} " + (f"P(success) drops by {format_mean_std(sens['mean_drop'], pct=False)}, "
+                                           f"flip rate {format_mean_std(sens['flip_rate'])} %" if sens else "n/a"))
     for c in summary["comparisons"].values():
         print(f"paired, over seeds: {c['only_a_correct']} test episodes right only for {c['a']}, "
               f"{c['only_b_correct']} only for {c['b']} (exact McNemar p = {c['p_value']:.2g})")
@@ -67,7 +72,8 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     report = {**main["selected_test"], "model": main["name"], "representations": summary["representations"],
               "device": summary["device"],
               "swap_accuracy": swap_accuracy(main["selected_test"]),
-              "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "valid_accuracy")
+              "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "test_instruction_sensitivity",
+                                                     "valid_accuracy")
                         if k in entry} for name, entry in summary["models"].items()},
               "comparisons": summary["comparisons"],
               "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},

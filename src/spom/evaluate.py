@@ -11,6 +11,7 @@ from spom.atomic import atomic_write_json
 from spom.data.episode import Episode
 from spom.metrics import classification_report, write_report
 from spom.operating import STANDARD, realised_table
+from spom.train import predict_logits, probs_from_logits, swap_candidates
 
 
 def episode_report(episodes: list[Episode], probs: np.ndarray, threshold: float, extra: dict | None = None) -> dict:
@@ -23,6 +24,39 @@ def episode_report(episodes: list[Episode], probs: np.ndarray, threshold: float,
 def swap_accuracy(report: dict) -> float | None:
     swap = report["per_failure_mode"].get("instruction_swap")
     return None if swap is None else swap["accuracy"]
+
+
+def instruction_sensitivity(model, table, tasks: list, temperature: float, threshold: float,
+                            precision: str = "fp32") -> dict:
+    """How much the answer depends on the instruction: each successful episode asked again with
+    the nearest instruction (in the model's language space) that is not one of its own task's,
+    so its antonym where the split has one, built on the fly (the data is not relabelled).
+    mean_drop: mean P(success | own) − P(success | swapped); flip_rate: share of those
+    successes answered failure once swapped. A model that ignores the instruction scores 0."""
+    import torch
+
+    if table.labels is None:
+        return {"n": 0, "mean_drop": None, "flip_rate": None, "reason": "no labels"}
+    candidates = swap_candidates(table, tasks, k=1)
+    rows = [i for i in range(len(table)) if int(table.labels[i]) == 1 and candidates[i]]
+    if not rows:
+        return {"n": 0, "mean_drop": None, "flip_rate": None,
+                "reason": "no successful episode has an instruction of another task to swap in"}
+    rows_t = torch.tensor(rows)
+    own = probs_from_logits(predict_logits(model, table, precision=precision, rows=rows_t), temperature)
+    swapped = probs_from_logits(predict_logits(model, table, precision=precision, rows=rows_t,
+                                               instr=torch.tensor([candidates[i][0] for i in rows])), temperature)
+    return {"n": len(rows), "mean_drop": float(np.mean(own - swapped)),
+            "flip_rate": float(np.mean(swapped < threshold)), "threshold": threshold,
+            "swap": "nearest other-task instruction in language space (antonyms first)"}
+
+
+def describe_sensitivity(s: dict) -> str:
+    """One line on instruction sensitivity, for the console."""
+    if not s["n"]:
+        return f"instruction sensitivity: n/a ({s['reason']})"
+    return (f"instruction sensitivity: P(success) drops by {s['mean_drop']:.3f} on average when a success's "
+            f"instruction is swapped for another task's; {s['flip_rate']:.1%} flip to failure (n {s['n']})")
 
 
 def save_report(report: dict, path, episodes: list[Episode], probs: np.ndarray) -> list[Path]:

@@ -13,7 +13,7 @@ from spom.atomic import atomic_write_json, copy_dir, writing
 from spom.device import describe, resolve_device
 from spom.data.layout import Dataset, fingerprint
 from spom.errors import SpomError
-from spom.evaluate import episode_report, save_report, swap_accuracy
+from spom.evaluate import episode_report, instruction_sensitivity, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
 from spom.features.store import choose_store
 from spom.metrics import mcnemar, mean_std
@@ -137,7 +137,10 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                                               hist["temperature"])
                     points = realised_table(STANDARD, valid["label"], valid["p_success"],
                                             [e.label for e in test_eps], probs)
-                    run["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points})
+                    sensitivity = instruction_sensitivity(model, tables["test"], [e.task for e in test_eps],
+                                                          hist["temperature"], THRESHOLD, precision)
+                    run["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points,
+                                                                               "instruction_sensitivity": sensitivity})
                     test_probs[variant, seed] = probs
                 ckpt = model.save_pretrained(vdir / f"seed{seed}" / "checkpoint",
                                              dataclasses.replace(vpreset, train=tcfg).to_dict(),
@@ -156,6 +159,10 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                 swaps = [swap_accuracy(r["test"]) for r in runs]
                 if None not in swaps:
                     entry["test_swap_accuracy"] = mean_std(swaps)
+                sens = [r["test"]["instruction_sensitivity"] for r in runs]
+                if all(x["n"] for x in sens):
+                    entry["test_instruction_sensitivity"] = {k: mean_std([x[k] for x in sens])
+                                                             for k in ("mean_drop", "flip_rate")}
                 entry["selected_test"] = best["test"]
                 save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
             summary["models"][variant] = entry

@@ -88,7 +88,8 @@ class Predictor:
     def representations(self) -> dict:
         return self.config["representations"]
 
-    def _probs(self, table) -> np.ndarray:
+    def probs(self, table) -> np.ndarray:
+        """P(success) of every sample of a FeatureTable (episode_table's)."""
         return probs_from_logits(predict_logits(self.model, table, precision=self.precision), self.temperature)
 
     def predict_many(self, instructions: list[str], befores: list, afters: list,
@@ -96,7 +97,7 @@ class Predictor:
                      cache: FeatureCache | None = None, progress: bool = False) -> np.ndarray:
         with torch.inference_mode():
             table = build_features(self.pool, instructions, befores, afters, None, narratives, cache, progress)
-            return self._probs(table)
+            return self.probs(table)
 
     def predict(self, instruction: str, before, after, narrative_before: str | None = None,
                 narrative_after: str | None = None) -> float:
@@ -115,15 +116,27 @@ class Predictor:
 
         return FrameStream(self, instruction, before, confirm, threshold, narrative_before)
 
-    def predict_episodes(self, episodes, cache: FeatureCache | None = None, progress: bool = True,
-                         features_in: str = "memory") -> np.ndarray:
-        """P(success) of each episode; features_in "disk" / "auto" keeps the features in the feature
-        store under the cache (bounded memory for a large split: spom.features.store)."""
+    def episode_table(self, episodes, cache: FeatureCache | None = None, progress: bool = True,
+                      features_in: str = "memory"):
+        """The episodes' FeatureTable; features_in "disk" / "auto" keeps the features in the
+        feature store under the cache (bounded memory for a large split: spom.features.store)."""
         store = None
         if cache is not None:
             store = choose_store(features_in, estimated_bytes(self.pool, len(episodes)), cache.root / "tables")
         with torch.inference_mode():
-            return self._probs(episode_features(self.pool, episodes, cache, progress, store))
+            return episode_features(self.pool, episodes, cache, progress, store)
+
+    def predict_episodes(self, episodes, cache: FeatureCache | None = None, progress: bool = True,
+                         features_in: str = "memory") -> np.ndarray:
+        """P(success) of each episode (features_in: see episode_table)."""
+        return self.probs(self.episode_table(episodes, cache, progress, features_in))
+
+    def instruction_sensitivity(self, table, episodes) -> dict:
+        """spom.evaluate.instruction_sensitivity of these episodes (table: episode_table's)."""
+        from spom.evaluate import instruction_sensitivity
+
+        return instruction_sensitivity(self.model, table, [e.task for e in episodes], self.temperature,
+                                       self.threshold, self.precision)
 
     def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
         return self.model.push_to_hub(repo_id, private, token)

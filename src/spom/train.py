@@ -84,16 +84,20 @@ def on_device(inputs: tuple, device: torch.device) -> tuple:
 
 @torch.no_grad()
 def predict_logits(model: LambdaRepformer, table: FeatureTable, batch_size: int | None = None,
-                   precision: str = "fp32") -> torch.Tensor:
-    """Logits of every sample, on the CPU, computed on the model's device."""
+                   precision: str = "fp32", rows: torch.Tensor | None = None,
+                   instr: torch.Tensor | None = None) -> torch.Tensor:
+    """Logits of every sample (or of `rows`, optionally paired with other instructions `instr`),
+    on the CPU, computed on the model's device."""
     if batch_size is None:  # pixels run through a backbone: smaller batches bound the memory
         batch_size = 32 if table.layout.fine_tuned else 256
+    rows = torch.arange(len(table)) if rows is None else rows
     model.eval()
     device = model.device
     out = []
-    for i in range(0, len(table), batch_size):
+    for i in range(0, len(rows), batch_size):
+        batch = table.batch(rows[i:i + batch_size], None if instr is None else instr[i:i + batch_size])
         with autocast(device, precision):
-            logits = model(*on_device(table.batch(torch.arange(i, min(i + batch_size, len(table)))), device))
+            logits = model(*on_device(batch, device))
         out.append(logits.float().cpu())
     return torch.cat(out) if out else torch.zeros(0, 2)
 

@@ -29,7 +29,8 @@ def register(sub) -> None:
 
 
 def run(a) -> None:
-    from spom.evaluate import episode_report, operating_points_report, save_predictions, save_report
+    from spom.evaluate import (describe_sensitivity, episode_report, operating_points_report, save_predictions,
+                               save_report)
     from spom.features.cache import FeatureCache
     from spom.operating import describe_realised
     from spom.predict import Predictor
@@ -51,14 +52,17 @@ def run(a) -> None:
         raise SpomError(f"{a.data}: episode {unlabelled[0]} has no label ('succeeded' is null); "
                         "use --no-labels to only predict")
     cache = FeatureCache(cache_dir(a))
-    probs = pred.predict_episodes(episodes, cache, features_in=a.features_in)
+    table = pred.episode_table(episodes, cache, features_in=a.features_in)
+    probs = pred.probs(table)
     extra = {"representations": pred.representations, "checkpoint": str(a.checkpoint),
              "data": str(a.data), "split": a.split, "device": pred.device}
     if a.no_labels:
         save_predictions(a.report, episodes, probs, pred, extra)
         print(f"wrote predictions for {len(episodes)} episodes to {a.report}")
         return
-    report = episode_report(episodes, probs, pred.threshold, {**extra, **operating_points_report(pred, episodes, probs)})
+    report = episode_report(episodes, probs, pred.threshold, {**extra, **operating_points_report(pred, episodes, probs),
+                                                             "instruction_sensitivity":
+                                                             pred.instruction_sensitivity(table, episodes)})
     if a.video:
         from spom.video import video_report
 
@@ -74,5 +78,6 @@ def run(a) -> None:
               f"frames, false alarms {v['false_alarm_rate']:.4f}, n {v['n']} (confirm {v['confirm']}; "
               f"{v['skipped_no_frames']} episodes without frames skipped)")
     print("operating point " + describe_realised(report["operating_point"]))
+    print(describe_sensitivity(report["instruction_sensitivity"]))
     print(f"representations used: {json.dumps(pred.representations)}; device: {pred.device}")
     print("wrote " + ", ".join(str(f) for f in files))
