@@ -98,3 +98,21 @@ def test_an_empty_cache_counts_no_hits(synthetic_dataset, tmp_path, caplog):
                   progress=False)
     line = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("features:"))
     assert line.startswith("features: 0 cache hits,") and "reused within this run" in line
+
+
+def test_entries_do_not_depend_on_what_an_earlier_run_left(tmp_path, effnet):
+    """A backbone's output moves in the last bits with its batch's other members (EfficientNet
+    on this CPU: ~1e-5), so a run that finds part of its features cached (a killed run left some)
+    must compute the rest in the batches a cold run would: the same entries, bit for bit."""
+    import shutil
+
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 255, (48, 48, 3), dtype=np.uint8) for _ in range(20)]
+    cold = encode_cached(effnet, images, FeatureCache(tmp_path / "cold"), progress=False)
+    shutil.copytree(tmp_path / "cold", tmp_path / "warm")
+    for i in (0, 1, 2, 17):  # the entries a kill kept from being written
+        next((tmp_path / "warm").rglob(f"{image_key(images[i])}.npz")).unlink()
+    warm = encode_cached(effnet, images, FeatureCache(tmp_path / "warm"), progress=False)
+    for a, b in zip(cold, warm):
+        for k in a:
+            assert a[k].tobytes() == b[k].tobytes(), k

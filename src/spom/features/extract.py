@@ -61,38 +61,45 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
                   batch_size: int = 16, progress: bool = True, desc: str | None = None,
                   precision: str = "fp32") -> list[dict]:
     """items: image paths / arrays / PIL images (image backbones) or strings (text backbones).
-    Returns one {output name: array} per item, in order. Duplicate contents are encoded once."""
+    Returns one {output name: array} per item, in order. Duplicate contents are encoded once.
+
+    The distinct items (in order of first appearance) fall into fixed batches of batch_size, and
+    a batch holding an item the cache lacks is computed whole: a backbone's output can depend on
+    its batch's other members in the last bits, so this way an entry's bytes never depend on
+    what an earlier (say, killed) run left in the cache."""
     text = backbone.kind == "text"
     key_of = text_key if text else image_key
     bid = cache_id(backbone, precision)
     keys = [key_of(it) for it in items]
+    distinct: dict[str, object] = {}  # key → its first item
+    for key, it in zip(keys, items):
+        distinct.setdefault(key, it)
     shapes = stored_shapes(backbone)
     found: dict[str, dict] = {}
-    todo: dict[str, object] = {}
-    for key, it in zip(keys, items):
-        if key in found or key in todo:
-            continue
-        hit = cache.get(bid, key, shapes) if cache is not None else None
-        if hit is None:
-            todo[key] = it
-        else:
-            found[key] = hit
-    pending = list(todo.items())
-    chunks = [pending[i:i + batch_size] for i in range(0, len(pending), batch_size)]
+    if cache is not None:
+        for key in distinct:
+            hit = cache.get(bid, key, shapes)
+            if hit is not None:
+                found[key] = hit
+    order = list(distinct.items())
+    chunks = [c for c in (order[i:i + batch_size] for i in range(0, len(order), batch_size))
+              if any(key not in found for key, _ in c)]
 
     def load(chunk):  # in the prefetch thread
         return backbone.prepare([it if text else load_rgb(it) for _, it in chunk])
 
-    bar = tqdm(total=len(pending), desc=desc or f"features {backbone.id.split('@')[0]}",
-               unit="item", disable=None if progress and pending else True, leave=False)
+    bar = tqdm(total=len(distinct) - len(found), desc=desc or f"features {backbone.id.split('@')[0]}",
+               unit="item", disable=None if progress and chunks else True, leave=False)
     for chunk, batch in prefetched(chunks, load):
         with autocast(backbone.device, precision):
             out = {name: t.cpu() for name, t in backbone.run(batch).items()}
         for j, (key, _) in enumerate(chunk):
+            if key in found:  # computed again only for its batch's sake: the cached entry stays
+                continue
             arrays = {name: _to_store(t[j]) for name, t in out.items()}
             if cache is not None:
                 cache.put(bid, key, arrays)
             found[key] = arrays
-        bar.update(len(chunk))
+            bar.update(1)
     bar.close()
     return [found[k] for k in keys]
