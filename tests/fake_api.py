@@ -6,6 +6,10 @@ and misbehaves on cue: rate limits, server errors, malformed replies, slow answe
         api.script.append(Rule(action="429", times=1))   # the next request is rate-limited
         ... create_narrator("openai:m", base_url=api.url) ...
         api.requests  # [Request(path, headers, body), ...]
+
+By default a chat or Gemini call is answered with a description of the image it carried; set
+`api.answers` (a function of the request → a text or an Answer) to script what the model says,
+with token log-probabilities (sent only when the request asks for them) or a refusal.
 """
 
 from __future__ import annotations
@@ -40,6 +44,56 @@ class Rule:
     when: Callable[[Request], bool] = lambda r: True
     retry_after: str = "1"
     sleep: float = 0.0
+    message: str = "Invalid request"  # the error message of a "400"
+
+
+@dataclass
+class Answer:
+    """A scripted model answer. tokens: per generated token, its candidates as (token, logprob),
+    the chosen one first; the text is then the chosen tokens joined. refusal: OpenAI's
+    message.refusal, or for Gemini a prompt blocked with this blockReason."""
+    text: str | None = None
+    tokens: list[list[tuple[str, float]]] | None = None
+    refusal: str | None = None
+
+    def content(self) -> str | None:
+        if self.text is not None or self.tokens is None:
+            return self.text
+        return "".join(t[0][0] for t in self.tokens)
+
+
+def images_of(req: Request) -> list[bytes]:
+    """Every image a chat or Gemini request carried, in order, over all its turns."""
+    out = []
+    for msg in req.body.get("messages", []):
+        for part in msg.get("content", []) if isinstance(msg.get("content"), list) else []:
+            if isinstance(part, dict) and part.get("type") == "image_url":
+                out.append(base64.b64decode(part["image_url"]["url"].split(",", 1)[1]))
+    for c in req.body.get("contents", []):
+        for part in c.get("parts", []):
+            if "inline_data" in part:
+                out.append(base64.b64decode(part["inline_data"]["data"]))
+    return out
+
+
+def turns_of(req: Request) -> list[tuple[str, list]]:
+    """(role, parts) per turn, each part a text or the bytes of an image, in either API's shape;
+    roles as sent ("assistant" for OpenAI, "model" for Gemini)."""
+    out = []
+    for msg in req.body.get("messages", []):
+        content = msg.get("content")
+        parts = [content] if isinstance(content, str) else [
+            p["text"] if p.get("type") == "text" else base64.b64decode(p["image_url"]["url"].split(",", 1)[1])
+            for p in content]
+        out.append((msg["role"], parts))
+    for c in req.body.get("contents", []):
+        out.append((c.get("role"), [p["text"] if "text" in p else base64.b64decode(p["inline_data"]["data"])
+                                    for p in c["parts"]]))
+    return out
+
+
+def asks_logprobs(req: Request) -> bool:
+    return bool(req.body.get("logprobs")) or bool((req.body.get("generationConfig") or {}).get("responseLogprobs"))
 
 
 def image_of(req: Request) -> bytes | None:
@@ -83,6 +137,7 @@ class FakeAPI:
     def __init__(self):
         self.requests: list[Request] = []
         self.script: list[Rule] = []
+        self.answers: Callable[[Request], str | Answer] | None = None
         self._lock = threading.Lock()
         api = self
 
@@ -138,20 +193,35 @@ class FakeAPI:
         elif action == "429":
             return self._send(h, 429, {"error": {"message": "Rate limit reached", "type": "requests",
                                                  "code": "rate_limit_exceeded"}}, {"Retry-After": rule.retry_after})
+        elif action == "400":
+            return self._send(h, 400, {"error": {"message": rule.message, "type": "invalid_request_error"}})
         elif action in ("500", "401"):
             msg = "Incorrect API key provided" if action == "401" else "The server had an error"
             return self._send(h, int(action), {"error": {"message": msg, "type": "server_error"}})
         elif action == "garbage":
             return self._send(h, 200, b"<html>upstream proxy error</html>")
         malformed = action == "malformed"
+        scripted = self.answers(req) if self.answers is not None and not malformed else None
+        answer = Answer(text=scripted) if isinstance(scripted, str) else scripted
         if req.path.endswith("/chat/completions"):
             message = {"role": "assistant", "refusal": None}
-            if not malformed:
+            logprobs = None
+            if answer is not None and answer.refusal is not None:
+                message.update(content=None, refusal=answer.refusal)
+            elif answer is not None:
+                message["content"] = answer.content()
+                if answer.tokens and req.body.get("logprobs"):
+                    k = req.body.get("top_logprobs") or 0
+                    logprobs = {"content": [
+                        {"token": t[0][0], "logprob": t[0][1], "bytes": list(t[0][0].encode()),
+                         "top_logprobs": [{"token": a, "logprob": lp, "bytes": list(a.encode())} for a, lp in t[:k]]}
+                        for t in answer.tokens], "refusal": None}
+            elif not malformed:
                 message["content"] = description(req)
             return self._send(h, 200, {
                 "id": "chatcmpl-1", "object": "chat.completion", "created": int(time.time()),
                 "model": req.body.get("model"),
-                "choices": [{"index": 0, "message": message, "logprobs": None, "finish_reason": "stop"}],
+                "choices": [{"index": 0, "message": message, "logprobs": logprobs, "finish_reason": "stop"}],
                 "usage": {"prompt_tokens": 100, "completion_tokens": 12, "total_tokens": 112}})
         if req.path.endswith("/embeddings"):
             texts = req.body["input"]
@@ -163,8 +233,20 @@ class FakeAPI:
             return self._send(h, 200, {"object": "list", "data": data, "model": req.body.get("model"),
                                        "usage": {"prompt_tokens": 5, "total_tokens": 5}})
         if req.path.endswith(":generateContent"):
-            cand = {"content": {"parts": [{"text": description(req)}], "role": "model"},
+            if answer is not None and answer.refusal is not None:
+                return self._send(h, 200, {"promptFeedback": {"blockReason": answer.refusal}})
+            text = answer.content() if answer is not None else description(req)
+            cand = {"content": {"parts": [{"text": text}], "role": "model"},
                     "finishReason": "STOP", "index": 0}
+            config = req.body.get("generationConfig") or {}
+            if answer is not None and answer.tokens and config.get("responseLogprobs"):
+                k = config.get("logprobs") or 0
+                cand["logprobsResult"] = {
+                    "topCandidates": [{"candidates": [{"token": a, "tokenId": 7, "logProbability": lp}
+                                                      for a, lp in t[:k]]} for t in answer.tokens],
+                    "chosenCandidates": [{"token": t[0][0], "tokenId": 7, "logProbability": t[0][1]}
+                                         for t in answer.tokens],
+                    "logProbabilitySum": sum(t[0][1] for t in answer.tokens)}
             if malformed:
                 cand = {"finishReason": "SAFETY", "index": 0}
             return self._send(h, 200, {"candidates": [cand], "usageMetadata": {
