@@ -226,7 +226,8 @@ def test_logprobs_give_p_true_for_auroc(api, data, family):
     # Without log-probabilities asked for: the hard answers, and the report says so.
     judge = Judge.create(f"{family}:m", base_url=api.url, policy=FAST, logprobs=False)
     r = judge_report(evaluate_judge(judge, test, progress=False))
-    assert not asks_logprobs(api.requests[-1]) and r["auroc"] == 0.5 and r["auroc_from"].startswith("hard answers")
+    assert not asks_logprobs(api.requests[-1]) and r["auroc"] == 0.5
+    assert r["auroc_from"] == "hard answers (1 / 0, 0.5 for abstentions): log-probabilities not asked for"
 
 
 def test_p_true_reads_the_decisive_token():
@@ -363,3 +364,14 @@ def test_a_tiny_local_instructblip_judges_one_side_by_side_image(data, tmp_path,
                            progress=False)
     assert again.counts == {"asked": 0, "cached": 2, "failed": 0} and judge.backend.narrator._model is None
     assert again.answers == [p["answer"] for p in r["predictions"]]
+
+
+def test_an_unreachable_server_stops_the_run(data):
+    from spom.apiclient import ApiError
+
+    dead = FakeAPI()
+    dead.server.server_close()  # a port nobody listens on
+    judge = Judge.create("openai:m", base_url=dead.url, policy=FAST)
+    with pytest.raises(ApiError, match=r"judge openai:m: .* \(cannot connect") as e:
+        evaluate_judge(judge, read_dataset(data).split("test"), progress=False)
+    assert e.value.fatal

@@ -152,7 +152,9 @@ class JudgeRun:
             source = (f"P(true) from log-probabilities for {k} of {len(answered)} answers, hard answers (1/0) for "
                       "the rest, 0.5 for abstentions")
         else:
-            source = "hard answers (1 / 0, 0.5 for abstentions): the API returned no log-probabilities"
+            why = ("the backend returned no log-probabilities" if self.judge.get("logprobs_requested")
+                   else "log-probabilities not asked for")
+            source = f"hard answers (1 / 0, 0.5 for abstentions): {why}"
         return {
             "judge": self.judge,
             "unparseable": sum(abstentions.values()),
