@@ -26,7 +26,7 @@ from spom.apiclient import ApiError, RetryPolicy, api_key, post_json
 from spom.baselines.conversation import SideBySide, Turn
 from spom.errors import SpomError
 from spom.narration.api import GeminiNarrator, OpenAIChatNarrator
-from spom.narration.api import _image_payload as image_payload  # the narrators' image encoding
+from spom.narration.api import image_payload  # the narrators' image encoding
 from spom.narration.narrator import NarrationError
 from spom.runlog import log
 

@@ -15,7 +15,7 @@ from spom.errors import SpomError
 from spom.narration.narrator import NarrationError, Narrator, register_narrator
 
 
-def _image_payload(image) -> tuple[str, bytes]:
+def image_payload(image) -> tuple[str, bytes]:
     """(mime type, bytes): JPEG / PNG files as they are, anything else re-encoded as PNG."""
     if isinstance(image, (str, Path)):
         suffix = Path(image).suffix.lower()
@@ -98,7 +98,7 @@ class OpenAIChatNarrator(_ApiNarrator):
         return {"Authorization": f"Bearer {key}"}
 
     def describe(self, image, prompt: str) -> str:
-        mime, data = _image_payload(image)
+        mime, data = image_payload(image)
         url = f"data:{mime};base64,{base64.b64encode(data).decode()}"
         body = {"model": self.model, "temperature": 0, "max_tokens": self.max_tokens,
                 "messages": [{"role": "user", "content": [
@@ -129,7 +129,7 @@ class GeminiNarrator(_ApiNarrator):
         return {"x-goog-api-key": key}
 
     def describe(self, image, prompt: str) -> str:
-        mime, data = _image_payload(image)
+        mime, data = image_payload(image)
         body = {"contents": [{"role": "user", "parts": [
                     {"text": prompt},
                     {"inline_data": {"mime_type": mime, "data": base64.b64encode(data).decode()}}]}],

@@ -22,10 +22,10 @@ class HFNarrator(Narrator):
 
     spec_form = "hf:<model id or folder>"
 
-    def __init__(self, name_or_path: str, decoding: Decoding | None = None, device: str | None = None):
+    def __init__(self, name_or_path: str, decoding: Decoding | None = None, device=None):
         self.name = name_or_path
         self.decoding = decoding or Decoding()
-        self.device = device
+        self.device = None if device is None else str(device)  # a torch.device too
         self.id = f"hf:{name_or_path}@{self.decoding.tag()}"
         self._model = self._processor = None
         self._lock = threading.Lock()
