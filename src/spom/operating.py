@@ -102,10 +102,10 @@ def choose(spec: str, labels=None, probs=None) -> OperatingPoint:
         return OperatingPoint(name, 0.5)
     if kind == "threshold":
         return OperatingPoint(name, x)
-    if labels is None or probs is None or len(labels) == 0:
+    y, p = _validation(labels, probs, name) if labels is not None and probs is not None else ((), ())
+    if len(y) == 0:
         raise SpomError(f"operating point {name!r} needs the checkpoint's validation scores, which it "
                         "does not have (made before spom 0.3): use 'default' or 'threshold:T', or retrain")
-    y, p = np.asarray(labels, dtype=bool), np.asarray(probs, dtype=float)
     if kind == "accuracy":
         return OperatingPoint(name, _best_accuracy(y, p))
     if kind == "precision":
@@ -114,6 +114,30 @@ def choose(spec: str, labels=None, probs=None) -> OperatingPoint:
         return OperatingPoint(name, _recall_threshold(y, p, x, name), target=x)
     q = conformal_quantile(np.where(y, 1.0 - p, p), x)
     return OperatingPoint(name, 1.0 - q, failure_at_most=q, target=1.0 - x)
+
+
+def _validation(labels, probs, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """The validation scores a checkpoint keeps (config.json "validation": "label", booleans, and
+    "p_success", probabilities in [0, 1], one of each per episode) as arrays; a SpomError naming
+    the field when they are anything else (a checkpoint is data from elsewhere)."""
+    where = f"operating point {name!r}: the checkpoint's validation scores"
+
+    def as_list(v):
+        if isinstance(v, np.ndarray):
+            return v.tolist() if v.ndim == 1 else None
+        return list(v) if isinstance(v, (list, tuple)) else None
+
+    ys, ps = as_list(labels), as_list(probs)
+    if ys is None or ps is None or len(ys) != len(ps):
+        raise SpomError(f"{where} are malformed: 'validation.label' and 'validation.p_success' must be "
+                        "lists of the same length")
+    if not all(isinstance(v, (bool, np.bool_)) or (isinstance(v, (int, np.integer)) and v in (0, 1)) for v in ys):
+        raise SpomError(f"{where} are malformed: 'validation.label' holds a value that is not a boolean")
+    if not all(isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+               and 0.0 <= v <= 1.0 for v in ps):
+        raise SpomError(f"{where} are malformed: 'validation.p_success' holds a value that is not a "
+                        "probability in [0, 1]")
+    return np.asarray(ys, dtype=bool), np.asarray(ps, dtype=float)
 
 
 def conformal_quantile(scores, alpha: float) -> float:

@@ -6,6 +6,7 @@ mean sentence length 5.66): lower-cased whitespace tokens of every episode's ins
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from pathlib import Path
 
@@ -21,6 +22,12 @@ def _label_name(label: bool | None) -> str:
 
 def _sorted_counts(values) -> dict:
     return dict(sorted(Counter(values).items()))
+
+
+def _name(value) -> str:
+    """A task or failure mode as counted: itself when a string (as spom writes them), else its
+    JSON text (an info.json written elsewhere may hold a number, a list, ... there)."""
+    return value if isinstance(value, str) else json.dumps(value, sort_keys=True, ensure_ascii=False)
 
 
 def dataset_card(dataset_or_episodes) -> dict:
@@ -40,8 +47,8 @@ def dataset_card(dataset_or_episodes) -> dict:
         "labels": _sorted_counts(_label_name(ep.label) for ep in episodes),
         "splits": {s: {"episodes": sum(c.values()), **dict(sorted(c.items()))}
                    for s, c in by_split.items()},
-        "tasks": _sorted_counts(ep.task for ep in episodes if ep.task is not None),
-        "failure_modes": _sorted_counts(ep.failure_mode for ep in episodes
+        "tasks": _sorted_counts(_name(ep.task) for ep in episodes if ep.task is not None),
+        "failure_modes": _sorted_counts(_name(ep.failure_mode) for ep in episodes
                                         if ep.failure_mode is not None),
         "language": {
             "vocabulary_size": len({w for t in tokens for w in t}),

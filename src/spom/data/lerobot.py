@@ -41,9 +41,23 @@ def _need(module: str):
                         "pip install 'spom[robot]'") from None
 
 
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except OSError:  # a name the file system cannot hold (too long): not there
+        return False
+
+
+def _index(value) -> int | None:
+    """An integer field (episode_index, task_index, ...) as an int; None when it is not one."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        return int(value)
+    return None
+
+
 def _read_parquet(path: Path, columns=None):
     pq = _need("pyarrow.parquet")
-    if not path.is_file():
+    if not _is_file(path):
         raise SpomError(f"{path}: parquet file not found")
     try:
         return pq.read_table(path, columns=columns)
@@ -73,22 +87,37 @@ class LeRobotSource:
         if not info_path.is_file():
             raise SpomError(f"{root}: no meta/info.json (not a LeRobot dataset folder)")
         self.info = info = read_json(info_path)
+        if not isinstance(info, dict):
+            raise SpomError(f"{info_path}: expected a JSON object")
         self.version = str(info.get("codebase_version", ""))
         if not self.version.startswith(("v2", "v3")):
             raise SpomError(f"{info_path}: codebase_version {self.version!r} is not supported "
                             "(v2.0, v2.1 or v3.0)")
         self.v3 = self.version.startswith("v3")
         self.features = info.get("features") or {}
+        if not isinstance(self.features, dict):
+            raise SpomError(f"{info_path}: 'features' is not an object")
         for key in ("data_path", "fps"):
             if key not in info:
                 raise SpomError(f"{info_path}: missing '{key}'")
-        cameras = sorted(k for k, f in self.features.items() if f.get("dtype") in ("video", "image"))
+        cameras = sorted(k for k, f in self.features.items()
+                         if isinstance(f, dict) and f.get("dtype") in ("video", "image"))
         if camera not in cameras:
             raise SpomError(f"{info_path}: no camera '{camera}' (cameras: {', '.join(cameras) or 'none'})")
         self.camera, self.is_video = camera, self.features[camera]["dtype"] == "video"
         if self.is_video and "video_path" not in info:
             raise SpomError(f"{info_path}: camera '{camera}' is a video but there is no 'video_path'")
-        self.fps = float(self.features[camera].get("info", {}).get("video.fps", info["fps"]))
+        for key in ("data_path", "video_path") if self.is_video else ("data_path",):
+            if not isinstance(info[key], str):
+                raise SpomError(f"{info_path}: '{key}' is not a path template (got {info[key]!r})")
+        camera_info = self.features[camera].get("info")
+        fps = camera_info.get("video.fps", info["fps"]) if isinstance(camera_info, dict) else info["fps"]
+        if not (isinstance(fps, (int, float)) and not isinstance(fps, bool) and 0 < fps < float("inf")):
+            raise SpomError(f"{info_path}: fps {fps!r} is not a positive number")
+        self.fps = float(fps)
+        self.chunks_size = _index(info.get("chunks_size", 1000))
+        if self.chunks_size is None or self.chunks_size < 1:
+            raise SpomError(f"{info_path}: 'chunks_size' {info.get('chunks_size')!r} is not a positive integer")
         self.tasks = self._tasks()
         self.episodes = self._episodes()
         self._by_index = {int(e["episode_index"]): e for e in self.episodes}
@@ -104,13 +133,18 @@ class LeRobotSource:
             text_col = next((c for c in ("task", "__index_level_0__") if c in table), None)
             if "task_index" not in table or text_col is None:
                 raise SpomError(f"{meta / 'tasks.parquet'}: expected columns task_index and task")
-            return {int(i): str(t) for i, t in zip(table["task_index"], table[text_col])}
-        if (meta / "tasks.jsonl").is_file():
-            try:
-                return {int(r["task_index"]): str(r["task"]) for r in read_jsonl(meta / "tasks.jsonl")}
-            except (KeyError, TypeError, ValueError):
-                raise SpomError(f"{meta / 'tasks.jsonl'}: each line needs task_index and task") from None
-        raise SpomError(f"{meta}: no tasks table (tasks.parquet or tasks.jsonl)")
+            pairs, where = list(zip(table["task_index"], table[text_col])), meta / "tasks.parquet"
+        elif (meta / "tasks.jsonl").is_file():
+            rows, where = read_jsonl(meta / "tasks.jsonl"), meta / "tasks.jsonl"
+            if not all(isinstance(r, dict) and "task_index" in r and "task" in r for r in rows):
+                raise SpomError(f"{where}: each line needs task_index and task")
+            pairs = [(r["task_index"], r["task"]) for r in rows]
+        else:
+            raise SpomError(f"{meta}: no tasks table (tasks.parquet or tasks.jsonl)")
+        bad = next((i for i, _ in pairs if _index(i) is None), False)
+        if bad is not False:
+            raise SpomError(f"{where}: task_index {bad!r} is not an integer")
+        return {_index(i): str(t) for i, t in pairs}
 
     def _episodes(self) -> list[dict]:
         meta = self.root / "meta"
@@ -129,8 +163,12 @@ class LeRobotSource:
                 raise SpomError(f"{meta}: no episodes.jsonl")
             rows = read_jsonl(path)
         for r in rows:
+            if not isinstance(r, dict):
+                raise SpomError(f"{meta}: an episode entry is not an object ({r!r})")
             if "episode_index" not in r:
                 raise SpomError(f"{meta}: an episode entry has no episode_index ({sorted(r)[:6]})")
+            if _index(r["episode_index"]) is None:
+                raise SpomError(f"{meta}: episode_index {r['episode_index']!r} is not an integer")
         return sorted(rows, key=lambda r: int(r["episode_index"]))
 
     def _success_signal(self, name: str | None) -> tuple[str, str]:
@@ -165,14 +203,14 @@ class LeRobotSource:
 
     def _data_file(self, ep: dict) -> Path:
         idx = int(ep["episode_index"])
-        chunk = idx // int(self.info.get("chunks_size", 1000))
+        chunk = idx // self.chunks_size
         try:
             if self.v3:
                 rel = self.info["data_path"].format(chunk_index=int(ep["data/chunk_index"]),
                                                     file_index=int(ep["data/file_index"]))
             else:
                 rel = self.info["data_path"].format(episode_chunk=chunk, episode_index=idx)
-        except (KeyError, IndexError, ValueError) as e:
+        except (KeyError, IndexError, ValueError, TypeError, AttributeError, OverflowError) as e:
             raise SpomError(f"{self.root}: episode {idx}: cannot resolve data_path ({e})") from None
         return self.root / rel
 
@@ -186,11 +224,11 @@ class LeRobotSource:
                     file_index=int(ep[f"videos/{key}/file_index"]))
                 start = float(ep[f"videos/{key}/from_timestamp"])
             else:
-                chunk = idx // int(self.info.get("chunks_size", 1000))
+                chunk = idx // self.chunks_size
                 rel = self.info["video_path"].format(episode_chunk=chunk, video_key=key,
                                                      episode_index=idx)
                 start = 0.0
-        except (KeyError, IndexError, ValueError) as e:
+        except (KeyError, IndexError, ValueError, TypeError, AttributeError, OverflowError) as e:
             raise SpomError(f"{self.root}: episode {idx}: cannot resolve video_path ({e})") from None
         return self.root / rel, start
 
@@ -207,10 +245,17 @@ class LeRobotSource:
             raise SpomError(f"{path}: episode {idx}: no column {', '.join(missing)}")
         if "task_index" in table.column_names:
             columns.append("task_index")
-        pc = _need("pyarrow.compute")
+        pa, pc = _need("pyarrow"), _need("pyarrow.compute")
+        kind = table.schema.field("episode_index").type
+        if not pa.types.is_integer(kind):
+            raise SpomError(f"{path}: column 'episode_index' holds {kind}, not integers")
         rows = table.filter(pc.equal(table["episode_index"], idx)).select(columns).to_pydict()
         if not rows["frame_index"]:
             raise SpomError(f"{path}: episode {idx}: no frames")
+        for col in ("frame_index", "task_index"):
+            bad = next((v for v in rows.get(col, ()) if _index(v) is None), False)
+            if bad is not False:
+                raise SpomError(f"{path}: episode {idx}: {col} {bad!r} is not an integer")
         order = np.argsort(rows["frame_index"], kind="stable")
         return {k: [v[i] for i in order] for k, v in rows.items()}
 
@@ -221,7 +266,8 @@ class LeRobotSource:
         for ep in self.episodes:
             idx = int(ep["episode_index"])
             rows = self._rows(ep, [col] if kind == "frame" else [])
-            path = self._data_file(ep).relative_to(self.root)
+            path = self._data_file(ep)
+            path = path.relative_to(self.root) if path.is_relative_to(self.root) else path
             if kind == "frame":
                 value = rows[col][-1]
                 label = as_label(value, f"{self.root / path}: episode {idx}: '{col}' at the last frame")
@@ -241,7 +287,8 @@ class LeRobotSource:
                                 "the tasks table")
             return self.tasks[t]
         tasks = ep.get("tasks") or []
-        if not tasks or not str(tasks[0]).strip():
+        tasks = [tasks] if isinstance(tasks, str) else tasks
+        if not isinstance(tasks, list) or not tasks or not str(tasks[0]).strip():
             raise SpomError(f"{self.root}: episode {idx}: no task text")
         return str(tasks[0])
 
@@ -253,9 +300,13 @@ class LeRobotSource:
                                  f"{ep.index} frame {i}") for i in picks]
         rows = self._rows(meta, [])
         video, start = self._video_file(meta)
-        if not video.is_file():
+        if not _is_file(video):
             raise SpomError(f"{video}: video file not found (episode {ep.index}, camera {self.camera})")
-        times = [start + float(rows["timestamp"][i]) for i in picks]
+        stamps = [rows["timestamp"][i] for i in picks]
+        bad = next((t for t in stamps if not isinstance(t, (int, float)) or isinstance(t, bool)), False)
+        if bad is not False:
+            raise SpomError(f"{self._data_file(meta)}: episode {ep.index}: timestamp {bad!r} is not a number")
+        times = [start + float(t) for t in stamps]
         return decode_frames(video, times, self.fps, f"{video}: episode {ep.index}")
 
 

@@ -31,16 +31,35 @@ _SHARD = re.compile(r"^(?P<name>.+)-(?P<split>[^-.]+)\.tfrecord-(?P<i>\d{5})-of-
 
 
 def declared_features(schema: dict, prefix: str = "") -> dict[str, dict]:
-    """features.json → {"steps/observation/image": {"pythonClassName": ..., "image": ...}, ...}."""
+    """features.json → {"steps/observation/image": {"pythonClassName": ..., "image": ...}, ...};
+    ValueError naming the feature where the schema is not TFDS's."""
+    where = prefix.rstrip("/") or "the top level"
+    if not isinstance(schema, dict):
+        raise ValueError(f"feature {where} is not an object")
     out = {}
-    inner = schema.get("featuresDict", {}).get("features")
+    features_dict = schema.get("featuresDict", {})
+    inner = features_dict.get("features") if isinstance(features_dict, dict) else None
     if inner is None and "sequence" in schema:
-        return declared_features(schema["sequence"]["feature"], prefix)
+        sequence = schema["sequence"]
+        if not isinstance(sequence, dict) or "feature" not in sequence:
+            raise ValueError(f"the sequence at {where} has no 'feature'")
+        return declared_features(sequence["feature"], prefix)
     if inner is None:
         return {prefix.rstrip("/"): schema}
+    if not isinstance(inner, dict):
+        raise ValueError(f"the features of {where} are not an object")
     for name, sub in inner.items():
         out.update(declared_features(sub, f"{prefix}{name}/"))
     return out
+
+
+def _count(x) -> int | None:
+    """An episode count as dataset_info.json writes it ("12", or 12); None for anything else."""
+    if isinstance(x, int) and not isinstance(x, bool):
+        return x if x >= 0 else None
+    if isinstance(x, str) and x.isascii() and x.isdigit() and len(x) < 20:
+        return int(x)
+    return None
 
 
 class RLDSSource:
@@ -72,10 +91,16 @@ class RLDSSource:
     def _dataset_info(self) -> dict:
         path = self.root / "dataset_info.json"
         info = read_json(path) if path.is_file() else {}
+        if not isinstance(info, dict) or not isinstance(info.get("splits", []), list):
+            raise SpomError(f"{path}: not a TFDS dataset info (expected an object with a list of 'splits')")
         lengths = None
         for s in info.get("splits", []):
-            if s.get("name") == self.split and "shardLengths" in s:
-                lengths = [int(x) for x in s["shardLengths"]]
+            if isinstance(s, dict) and s.get("name") == self.split and "shardLengths" in s:
+                lengths = s["shardLengths"]
+                if not isinstance(lengths, list) or not all(_count(x) is not None for x in lengths):
+                    raise SpomError(f"{path}: 'shardLengths' of split '{self.split}' is not a list of "
+                                    f"episode counts (got {lengths!r})")
+                lengths = [_count(x) for x in lengths]
         if lengths is not None and len(lengths) != len(self.shards):
             raise SpomError(f"{path}: lists {len(lengths)} shards for split '{self.split}', "
                             f"the folder has {len(self.shards)}")
@@ -85,12 +110,16 @@ class RLDSSource:
         path = self.root / "features.json"
         if not path.is_file():
             return  # the records themselves are checked as they are read
-        declared = declared_features(read_json(path))
+        try:
+            declared = declared_features(read_json(path))
+        except ValueError as e:
+            raise SpomError(f"{path}: not a TFDS feature schema ({e})") from None
         for key in (self.image_key, REWARD, IS_FIRST, IS_LAST):
             if key not in declared:
                 raise SpomError(f"{path}: no feature '{key}' (declared: "
                                 f"{', '.join(sorted(declared)[:12])}...)")
-        fmt = declared[self.image_key].get("image", {}).get("encodingFormat", "png")
+        image = declared[self.image_key].get("image", {})
+        fmt = image.get("encodingFormat", "png") if isinstance(image, dict) else None
         if fmt not in ("jpeg", "png"):
             raise SpomError(f"{path}: '{self.image_key}' is encoded as {fmt!r}, not jpeg or png")
         if not any(k in declared for k in INSTRUCTION_FALLBACKS):
@@ -183,5 +212,13 @@ class RLDSSource:
             raise SpomError(f"{where}: cannot read ({e.strerror})") from None
         if data is None:
             raise SpomError(f"{where}: record missing (the shard changed since it was scanned)")
-        images = self._episode(data, where).bytes_list(self.image_key, picks)
+        ex = self._episode(data, where)
+        try:
+            steps = ex.count(self.image_key) if self.image_key in ex else 0
+            if any(not 0 <= i < steps for i in picks):
+                raise SpomError(f"{where}: no step {max(picks)} image (the record holds {steps}; the shard "
+                                "changed since it was scanned)")
+            images = ex.bytes_list(self.image_key, picks)
+        except ValueError as e:
+            raise SpomError(f"{where}: {e}") from None
         return [check_encoded(img, f"{where}: step {i} image") for i, img in zip(picks, images)]

@@ -93,10 +93,11 @@ def _fields(buf):
             if pos + n > end:
                 raise ValueError("truncated length-delimited field")
             value, pos = buf[pos:pos + n], pos + n
-        elif wire == 5:
-            value, pos = buf[pos:pos + 4], pos + 4
-        elif wire == 1:
-            value, pos = buf[pos:pos + 8], pos + 8
+        elif wire in (5, 1):
+            n = 4 if wire == 5 else 8
+            if pos + n > end:
+                raise ValueError("truncated fixed-size field")
+            value, pos = buf[pos:pos + n], pos + n
         else:
             raise ValueError(f"unsupported wire type {wire}")
         yield number, wire, value
@@ -151,7 +152,7 @@ class Example:
 
     def count(self, key: str) -> int:
         """Number of values of a bytes feature, without copying them."""
-        return sum(1 for lst in self._list(key, 1, "bytes") for n, _, _ in _fields(lst) if n == 1)
+        return sum(1 for lst in self._list(key, 1, "bytes") for n, w, _ in _fields(lst) if n == 1 and w == 2)
 
     def bytes_list(self, key: str, picks=None) -> list[bytes]:
         """All values, or those at positions `picks` (copying only those)."""
@@ -163,8 +164,11 @@ class Example:
         parts = []
         for lst in self._list(key, 2, "float"):
             for n, w, v in _fields(lst):
-                if n == 1:  # packed (wire 2) or one value (wire 5): both little-endian float32
-                    parts.append(np.frombuffer(v, dtype="<f4"))
+                if n != 1:
+                    continue
+                if w not in (2, 5) or len(v) % 4:  # packed (wire 2) or one value (wire 5): float32
+                    raise ValueError(f"feature {key!r}: malformed float values")
+                parts.append(np.frombuffer(v, dtype="<f4"))
         return np.concatenate(parts) if parts else np.zeros(0, np.float32)
 
     def int64_list(self, key: str) -> np.ndarray:
@@ -175,6 +179,8 @@ class Example:
                     continue
                 if w == 0:
                     out.append(_signed64(v))
+                elif w != 2:  # one value (wire 0) or packed (wire 2)
+                    raise ValueError(f"feature {key!r}: malformed int64 values")
                 else:
                     pos = 0
                     while pos < len(v):

@@ -86,21 +86,45 @@ def get_preset(name: str) -> Preset:
     files = _builtin_files()
     if name in files:
         return load_preset_file(files[name])
-    if name.endswith(".toml") or Path(name).exists():
+    if name.endswith(".toml") or _exists(name):
         return load_preset_file(Path(name))
     raise SpomError(f"unknown preset {name!r} (available: {', '.join(preset_names())}; or a path to a .toml file)")
+
+
+def _exists(name: str) -> bool:
+    try:
+        return Path(name).exists()
+    except OSError:  # a name the file system cannot hold (too long): no such file
+        return False
+
+
+def _parse_toml(text: str) -> dict:
+    """tomllib.loads; TOML that Python cannot hold is a SpomError (the caller names the input),
+    TOML that is not TOML raises TOMLDecodeError as before."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        raise
+    except ValueError as e:  # an integer of more than 4,300 digits (int()'s limit)
+        raise SpomError(f"invalid TOML ({str(e).partition(';')[0]})") from None
+    except RecursionError:
+        raise SpomError("invalid TOML (arrays or inline tables nested too deeply)") from None
 
 
 def load_preset_file(path) -> Preset:
     where = f"preset file {path}"
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise SpomError(f"{where}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except (OSError, ValueError) as e:  # ValueError: not UTF-8, or a NUL in the file name
         raise SpomError(f"{where}: cannot be read ({e})") from None
+    try:
+        data = _parse_toml(text)
     except tomllib.TOMLDecodeError as e:
         raise SpomError(f"{where}: invalid TOML ({e})") from None
+    except SpomError as e:
+        raise SpomError(f"{where}: {e}") from None
     unknown = sorted(set(data) - {"name", "base", *SECTIONS})
     if unknown:
         raise SpomError(f"{where}: unknown field {unknown[0]!r} (known: name, base, {', '.join(SECTIONS)})")
@@ -139,9 +163,11 @@ def apply_settings(preset: Preset, settings: list[str]) -> Preset:
         if section not in SECTIONS:
             raise SpomError(f"--set {item!r}: unknown section {section!r} (known: {', '.join(SECTIONS)})")
         try:
-            value = tomllib.loads(f"v = {text.strip()}")["v"]
+            value = _parse_toml(f"v = {text.strip()}")["v"]
         except tomllib.TOMLDecodeError:
             value = text.strip()
+        except SpomError as e:
+            raise SpomError(f"--set {item!r}: {e}") from None
         preset = preset.with_values(section, {name: value}, "--set")
     return preset
 

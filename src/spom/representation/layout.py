@@ -18,13 +18,14 @@ that is fine-tuned runs inside the model on preprocessed pixels, fed under "pixe
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
 
-from spom.errors import SpomError
-from spom.representation.config import RepresentationConfig, split_source
+from spom.errors import SpomError, require
+from spom.representation.config import RepresentationConfig, is_source, split_source
 
 IMAGE_SLOTS = ("sr", "ar", "nr")
 
@@ -43,6 +44,16 @@ class Slot:
     source: str  # "<backbone>:<output>"
     tokens: int
     dim: int
+
+    def __post_init__(self):
+        # A layout is read back from a checkpoint's config.json: data from elsewhere.
+        require(self.slot in (*IMAGE_SLOTS, "language"), "slot", f"must be one of {', '.join(IMAGE_SLOTS)}, language",
+                self.slot)
+        require(is_source(self.source), "source", 'must be a "<backbone>:<output>" string', self.source)
+        for name in ("tokens", "dim"):
+            v = getattr(self, name)
+            require(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 1, name,
+                    "must be an integer of at least 1", v)
 
     @property
     def key(self) -> str:
@@ -85,11 +96,30 @@ class TokenLayout:
 
     @staticmethod
     def from_dict(d: dict) -> "TokenLayout":
+        """A layout as a checkpoint's config.json stores it; SpomError "token layout: ..." naming
+        the field when it is malformed."""
+        def slots(part: str, kinds: tuple) -> list[Slot]:
+            out = []
+            for i, s in enumerate(d[part]):
+                try:
+                    slot = Slot(**s)
+                except SpomError as e:
+                    raise SpomError(f"token layout: {part}[{i}]: {e}") from None
+                require(slot.slot in kinds, f"layout.{part}[{i}].slot", f"must be one of {', '.join(kinds)}",
+                        slot.slot)
+                out.append(slot)
+            return out
+
         try:
-            return TokenLayout([Slot(**s) for s in d["image"]], [Slot(**s) for s in d["text"]],
-                               int(d.get("grid_pool", 1)), list(d.get("fine_tuned", [])))
-        except (KeyError, TypeError) as e:
+            image, text = slots("image", IMAGE_SLOTS), slots("text", ("language",))
+            grid_pool, fine_tuned = d.get("grid_pool", 1), d.get("fine_tuned", [])
+        except (KeyError, TypeError, AttributeError) as e:
             raise SpomError(f"token layout: malformed ({e})") from None
+        require(isinstance(grid_pool, int) and not isinstance(grid_pool, bool) and grid_pool >= 1,
+                "layout.grid_pool", "must be an integer of at least 1", grid_pool)
+        require(isinstance(fine_tuned, list) and all(isinstance(n, str) and n for n in fine_tuned),
+                "layout.fine_tuned", "must be a list of backbone names", fine_tuned)
+        return TokenLayout(image, text, grid_pool, list(fine_tuned))
 
     @staticmethod
     def from_shapes(image_shapes: dict, text_shapes: dict, rep: RepresentationConfig | None = None,
@@ -102,8 +132,11 @@ class TokenLayout:
         def slot_of(key):
             return ("nr", key[3:]) if key.startswith("nr:") else ("ar" if key in ar else "sr", key)
 
-        image = [Slot(*slot_of(k), int(t), int(d)) for k, (t, d) in image_shapes.items()]
-        text = [Slot("language", k, int(t), int(d)) for k, (t, d) in text_shapes.items()]
+        try:
+            image = [Slot(*slot_of(k), int(t), int(d)) for k, (t, d) in image_shapes.items()]
+            text = [Slot("language", k, int(t), int(d)) for k, (t, d) in text_shapes.items()]
+        except (AttributeError, TypeError, ValueError, OverflowError) as e:  # not {key: [tokens, dim]}
+            raise SpomError(f"token layout: malformed image_shapes / text_shapes ({e})") from None
         return TokenLayout(image, text, rep.grid_pool, list(fine_tuned))
 
 
