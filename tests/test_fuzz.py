@@ -1288,9 +1288,6 @@ def test_checkpoint_layer_count_is_checked_before_building(checkpoint, tmp_path)
         LambdaRepformer.from_pretrained(folder)
 
 
-@pytest.mark.xfail(strict=True, reason="spom.load: a 'validation' or 'backbones' that is not an object raises "
-                   "AttributeError (.get / .items), a 'temperature' that is not a number ValueError: "
-                   "src/spom/predict.py:57, :49 and :25")
 @pytest.mark.parametrize("edit", ["validation", "backbones", "temperature"])
 def test_load_with_malformed_validation_backbones_or_temperature(checkpoint, tmp_path, edit):
     from spom.predict import Predictor

@@ -50,6 +50,9 @@ class Predictor:
     def _check_backbones(self, path) -> None:
         # The same weights *and* preprocessing as in training, or the features mean something else.
         have, want = self.backbone_ids, self.config.get("backbones", {})
+        if not isinstance(want, dict):
+            raise SpomError(f"{path}: field 'backbones' of config.json must be an object of backbone ids "
+                            f"(got {type(want).__name__})")
         for name, bid in want.items():
             if have.get(name) != bid:
                 raise SpomError(f"{path}: checkpoint was trained with backbone {bid!r}; "
