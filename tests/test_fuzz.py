@@ -18,8 +18,10 @@ from __future__ import annotations
 import contextlib
 import copy
 import csv
+import importlib
 import io
 import json
+import pkgutil
 import shutil
 import signal
 import struct
@@ -36,7 +38,15 @@ from hypothesis.extra import numpy as hnp
 from PIL import Image
 
 import formats  # tests/formats.py: writers of the robot formats
+import spom
 from spom.errors import SpomError
+
+# hypothesis also draws the constants written in the local modules loaded (spom's source): every
+# spom module is loaded first, so the examples are those of this commit whether this file runs
+# alone or in the whole suite.
+for _module in pkgutil.walk_packages(spom.__path__, "spom."):
+    if not _module.name.endswith("__main__"):  # (runs the CLI)
+        importlib.import_module(_module.name)
 
 # Each test sets its max_examples; the whole file takes one to two minutes on a shared 2-core
 # machine. report_multiple_bugs=False: the first bug found is shrunk and reported, quickly.
@@ -580,7 +590,7 @@ def mutate_layout(data, root: Path) -> None:
                 ep.rename(ep.parent / new)
         elif op == "hidden":
             (ep.parent / ".cache").mkdir(exist_ok=True)
-        elif op == "broken-link":
+        elif op == "broken-link" and not (ep / "3.png").is_symlink():  # (an earlier edit may have made it)
             (ep / "3.png").symlink_to(root / "nowhere.png")
         elif op == "hsr" and (root / "info.json").is_file():
             (root / "info.json").rename(root / "hsr_info.json")
