@@ -7,10 +7,10 @@ or deleted, files truncated, bytes flipped or inserted, CRCs recomputed so the p
 them is reached, parquet columns dropped or retyped. Seeds are fixed (derandomize), so a run
 is reproducible; a failure prints the smallest input hypothesis found.
 
-Known bugs not fixed yet are pinned by the xfail(strict=True) tests at the end of each section,
-one minimal reproducer each (the reason names the file and line); the fuzz tests above them
-leave those inputs out, so they keep guarding everything else, and should take them in once the
-bug is fixed (a fixed bug turns its xfail into a failure: XPASS(strict)).
+A bug found and fixed keeps a minimal reproducer as a plain test at the end of its section (a
+comment says what it raised before). A bug found but not fixed yet is pinned there as an
+xfail(strict=True) naming the file and line, and the fuzz test above it leaves those inputs out
+until the fix (which turns the xfail into a failure: XPASS(strict)); none is pinned now.
 """
 
 from __future__ import annotations
@@ -102,8 +102,8 @@ def ok(result) -> bool:
 TEXT = st.text(max_size=12) | st.sampled_from(
     ["", " ", "\x00", "\t\n", "é", "🤖", "\ud7ff", "a" * 300, "../../etc/passwd", "train", "test",
      "episode0", "null", "1e999", "NaN", "-0", "0x10", "true", "{", "[", "\"", "\\", "%s", "{0}", "a:b"])
-# JSON leaves. Integers stay far from the 4,300-digit limit of int(str) (a known bug of the
-# JSON reader, pinned at the end of the dataset section).
+# JSON leaves. (json.dumps cannot write integers beyond the 4,300-digit limit of int(str): the
+# "limits" byte edit below puts them, and nesting deeper than the recursion limit, in the bytes.)
 JSON_LEAF = (st.none() | st.booleans() | st.integers(-2**70, 2**70)
              | st.sampled_from([0, 1, -1, 2, 2**31, 2**63, -2**63, 2**64, 10**30])
              | st.floats() | TEXT)
@@ -168,7 +168,7 @@ def mutate_bytes(data, raw: bytes, most: int = 3) -> bytes:
     b = bytearray(raw)
     for _ in range(data.draw(st.integers(1, most), label="byte edits")):
         op = data.draw(st.sampled_from(["truncate", "flip", "insert", "delete", "dup", "bom",
-                                        "not-utf8", "nul", "noise"]), label="byte op")
+                                        "not-utf8", "nul", "noise", "limits"]), label="byte op")
         i = data.draw(st.integers(0, len(b)), label="at")
         if op == "truncate":
             del b[i:]
@@ -188,6 +188,8 @@ def mutate_bytes(data, raw: bytes, most: int = 3) -> bytes:
             b[i:i] = b"\x00"
         elif op == "noise":
             b = bytearray(data.draw(st.binary(max_size=64), label="noise"))
+        elif op == "limits":  # what Python's parsers refuse outside their own error types
+            b[i:i] = data.draw(st.sampled_from([b"9" * 5000, b"[" * 100_000, b"{\"a\":" * 50_000]))
     return bytes(b)
 
 
@@ -204,7 +206,7 @@ def rewrite_json(data, path: Path) -> None:
     """Mutate a JSON file in place (as bytes when an earlier edit left it unreadable)."""
     try:
         value = json.loads(path.read_bytes())
-    except ValueError:
+    except (ValueError, RecursionError):
         path.write_bytes(mutate_bytes(data, path.read_bytes()))
     else:
         path.write_bytes(json_file_bytes(data, value))
@@ -339,7 +341,7 @@ _PIL_MODES = ["1", "L", "P", "RGB", "RGBA", "CMYK", "YCbCr", "LAB", "HSV", "I", 
 
 
 @settings(FUZZ, max_examples=200)
-@given(st.sampled_from(_PIL_MODES), st.integers(1, 6), st.integers(1, 6), st.integers(0, 2**16))
+@given(st.sampled_from(_PIL_MODES), st.integers(0, 6), st.integers(0, 6), st.integers(0, 2**16))
 def test_pil_images_of_every_mode(mode, w, h, fill):
     from spom.data.images import load_rgb
 
@@ -352,23 +354,23 @@ def test_pil_images_of_every_mode(mode, w, h, fill):
     assert_rgb(answer(load_rgb, img))
 
 
-@pytest.mark.xfail(strict=True, reason="a PIL image without pixels is read as an empty array (an array of that "
-                   "shape is refused): src/spom/data/images.py:19 (_pil_to_rgb checks no size)")
 @pytest.mark.parametrize("size", [(0, 0), (0, 5), (5, 0)])
 def test_pil_image_without_pixels_is_refused(size):
+    # (was read as an empty array, where an array of that shape is refused)
     from spom.data.images import load_rgb
 
-    with pytest.raises(SpomError, match="PIL image"):
+    with pytest.raises(SpomError, match="PIL image: image of .* pixels has no pixels"):
         load_rgb(Image.new("RGB", size))
 
 
-@pytest.mark.xfail(strict=True, reason="a path name too long for the file system raises OSError (ENAMETOOLONG) "
-                   "from Path.exists(): src/spom/data/images.py:102 (load_rgb)")
 def test_image_path_too_long_for_the_file_system():
+    # (raised OSError ENAMETOOLONG from Path.exists() before load_rgb checked files with os.stat)
     from spom.data.images import load_rgb
 
-    with pytest.raises(SpomError, match="image file not found"):
+    with pytest.raises(SpomError, match=r"^x{300}\.png: cannot read image file"):
         load_rgb("x" * 300 + ".png")
+    with pytest.raises(SpomError, match="^before: cannot read image file"):
+        load_rgb("x" * 300 + ".png", "before")
 
 
 # --- operating points: spom.operating.parse / choose ---------------------------------------
@@ -669,22 +671,24 @@ def test_dataset_not_a_folder(tmp_path):
         assert not ok(answer(read_dataset, root))
 
 
-# JSON that Python's json module refuses outside JSONDecodeError: spom.data.io.read_json (every
-# JSON file of a dataset or source: info.json, LeRobot meta/info.json, RLDS dataset_info.json)
-# lets it through. The fuzz strategies above leave these out.
-JSON_BEYOND = {"deep": b"[" * 100_000, "digits": b"1" * 5000}
+# JSON that Python's json module refuses outside JSONDecodeError (RecursionError, ValueError),
+# which spom.data.io let through (every JSON file of a dataset, source or checkpoint reads there).
+# The fuzz strategies above cannot write these (json.dumps refuses them too).
+JSON_BEYOND = {"deep": b"[" * 100_000, "digits": b"1" * 5000, "deep-line": b'{"a": ' + b"[" * 100_000}
 
 
-@pytest.mark.xfail(strict=True, reason="json.loads raises RecursionError (deep nesting) and ValueError (an "
-                   "integer of more than 4,300 digits), which read_json does not catch: src/spom/data/io.py:15 (read_json)")
 @pytest.mark.parametrize("content", sorted(JSON_BEYOND))
 def test_info_json_python_cannot_hold(dataset_template, tmp_path, content):
+    from spom.data.io import read_jsonl
     from spom.data.layout import read_dataset
 
     root = shutil.copytree(dataset_template, tmp_path / "data")
     (root / "info.json").write_bytes(JSON_BEYOND[content])
-    with pytest.raises(SpomError, match="info.json: not valid JSON"):
+    with pytest.raises(SpomError, match=r"info.json: not valid JSON \((nested too deeply|a number of more than)"):
         read_dataset(root)
+    (tmp_path / "episodes.jsonl").write_bytes(b"{}\n" + JSON_BEYOND[content])
+    with pytest.raises(SpomError, match=r"episodes.jsonl line 2: not valid JSON"):
+        read_jsonl(tmp_path / "episodes.jsonl")
 
 
 # --- manifests: spom.data.manifest (CSV and JSON lines) ---------------------------------------
@@ -706,7 +710,7 @@ def manifest_images(folder: Path) -> dict[str, str]:
             "dotted": "./shots/../shots/1.jpg", "spaced": "  shots/0.png  ", "bad": "shots/bad.png",
             "empty-file": "shots/empty.png", "txt": "shots/notes.txt", "dir": "shots/dir.png",
             "missing": "shots/none.png", "empty": "", "blank": "   ", "nul": "shots/\x000.png",
-            "upper": "SHOTS/0.PNG", "root": "/", "url": "https://example.com/0.png"}
+            "upper": "SHOTS/0.PNG", "root": "/", "url": "https://example.com/0.png", "long": "x" * 300 + ".png"}
 
 
 VALID_CELL = {"instruction": ["open the drawer", " Close it ", "pick, then place", 'say "hi"', "line\nbreak"],
@@ -808,26 +812,30 @@ def test_manifest_missing_or_a_folder(tmp_path):
         assert not ok(answer(read_manifest, path))
 
 
-@pytest.mark.xfail(strict=True, reason="a CSV cell over csv.field_size_limit() (128 KiB) raises _csv.Error: "
-                   "src/spom/data/manifest.py:70 (_records iterates without catching csv.Error)")
-def test_manifest_cell_over_the_csv_field_limit(tmp_path):
+@pytest.mark.parametrize("where", ["row", "header"])
+def test_manifest_cell_over_the_csv_field_limit(tmp_path, where):
+    # (raised _csv.Error: field larger than field limit (131072))
     from spom.data.manifest import read_manifest
 
     path = tmp_path / "runs.csv"
-    path.write_text("instruction,before,after\n" + "x" * 200_000 + ",a.png,b.png\n")
-    with pytest.raises(SpomError, match="runs.csv"):
+    big = "x" * 200_000
+    path.write_text(f"instruction,before,after\n{big},a.png,b.png\n" if where == "row"
+                    else f"instruction,before,after,{big}\nopen it,a.png,b.png,\n")
+    line = 2 if where == "row" else 1
+    with pytest.raises(SpomError, match=f"runs.csv line {line}: not readable as CSV \\(field larger than field limit"):
         read_manifest(path)
 
 
-@pytest.mark.xfail(strict=True, reason="an image path too long for the file system raises OSError (ENAMETOOLONG) "
-                   "from Path.is_file(): src/spom/data/manifest.py:83 (_image)")
 def test_manifest_image_path_too_long_for_the_file_system(tmp_path):
+    # (raised OSError ENAMETOOLONG from Path.exists(); the manifest's own path from Path.is_file())
     from spom.data.manifest import read_manifest
 
     path = tmp_path / "runs.csv"
     path.write_text(f"instruction,before,after\nopen the drawer,{'x' * 300}.png,b.png\n")
-    with pytest.raises(SpomError, match="image file not found"):
+    with pytest.raises(SpomError, match=r"runs.csv line 2 \(before\): image file not found: .*File name too long"):
         read_manifest(path)
+    with pytest.raises(SpomError, match="manifest not found"):
+        read_manifest(tmp_path / ("x" * 300 + ".csv"))
 
 
 # --- TFRecord and RLDS: spom.data.tfrecord, spom.data.rlds --------------------------------------
@@ -1127,7 +1135,7 @@ def mutate_lerobot(data, root: Path) -> None:
         if op == "jsonl":
             try:
                 lines = [json.loads(line) for line in path.read_text().splitlines()]
-            except ValueError:  # damaged by an earlier edit
+            except (ValueError, RecursionError):  # damaged by an earlier edit
                 lines = []
             if lines and data.draw(st.booleans(), label="as json"):
                 i = data.draw(st.integers(0, len(lines) - 1), label="line")
@@ -1177,11 +1185,12 @@ def test_lerobot_datasets(lerobot_templates, kind, data):
 
 # --- checkpoints: spom.model.pretrained.read_config, LambdaRepformer.from_pretrained, spom.load ----
 
-# Integers in a checkpoint's config stay small: a layer count or width of 10**6 makes the model
-# being built take minutes and gigabytes before the weights are compared (pinned below).
+# Sizes as large as torch refuses (2**63) or would take minutes and gigabytes to build (10**6
+# layers): the weights' shapes refuse them first.
 CKPT_LEAF = (st.none() | st.booleans() | st.integers(-3, 64) | st.floats() | TEXT
              | st.sampled_from(["sr", "ar", "nr", "language", "efficientnet-lite0:grid", "minilm-l6:tokens", "cross",
-                                "self", "after_only", "instruction_only", "spom-checkpoint", 1, 2, 0.5]))
+                                "self", "after_only", "instruction_only", "spom-checkpoint", 1, 2, 0.5,
+                                10**6, 2**20, 2**31, 2**62, 2**63, 2**64]))
 CKPT_JSON = st.recursive(CKPT_LEAF, lambda c: st.lists(c, max_size=3) | st.dictionaries(TEXT, c, max_size=3),
                          max_leaves=6)
 # Where a config is mutated: mostly what rebuilds the model and what predictions read.
@@ -1248,16 +1257,8 @@ def test_checkpoint_configs(checkpoint, data):
         if isinstance(v, dict):  # what Predictor.use reads
             for spec in STANDARD:
                 answer(choose, spec, v.get("label"), v.get("p_success"))
-        if not predictor_bug(model.config):
-            predictor = answer(Predictor.load, folder, "cpu")
-            assert not ok(predictor) or 0.0 <= predictor.threshold <= 1.0 + 1e-9
-
-
-def predictor_bug(config: dict) -> bool:
-    """A config that meets one of spom.load's known bugs (pinned below)."""
-    v = config.get("validation")
-    return (bool(v) and not isinstance(v, dict)) or isinstance(config.get("temperature"), str) \
-        or not isinstance(config.get("backbones", {}), dict)
+        predictor = answer(Predictor.load, folder, "cpu")
+        assert not ok(predictor) or 0.0 <= predictor.threshold <= 1.0 + 1e-9
 
 
 def with_config(checkpoint, tmp_path, edit) -> Path:
@@ -1274,27 +1275,44 @@ def _set(path, value):
     return edit
 
 
-@pytest.mark.xfail(strict=True, reason="a width too large for torch (a token or feature count of 2**63) escapes as "
-                   "TypeError while the model is built, before the weights are compared: "
-                   "src/spom/model/pretrained.py:89 (from_pretrained builds the model outside its try)")
 @pytest.mark.parametrize("path", [("layout", "image", 0, "dim"), ("layout", "text", 0, "tokens"),
-                                  ("preset", "decoder", "ff")])
-def test_checkpoint_width_beyond_torch(checkpoint, tmp_path, path):
+                                  ("preset", "decoder", "ff"), ("preset", "decoder", "d_model")])
+@pytest.mark.parametrize("size", [2**63, 2**20])
+def test_checkpoint_width_beyond_torch_or_the_weights(checkpoint, tmp_path, path, size):
+    # (2**63 escaped as TypeError / RuntimeError while the model was built, before the weights
+    # were compared; 2**20 was built, gigabytes, before the weights were found to differ)
     from spom.model.repformer import LambdaRepformer
 
-    folder = with_config(checkpoint, tmp_path, _set(path, 2**63))
-    with pytest.raises(SpomError, match="config.json|model.safetensors"):
+    if path[-1] == "d_model" and size == 2**63:  # (n_heads must divide it)
+        size = 2**62
+    folder = with_config(checkpoint, tmp_path, _set(path, size))
+    where = "config.json: describes a model torch cannot build" if size > 2**20 else \
+        "model.safetensors: weights do not match the checkpoint config .* has shape"
+    with time_limit(10), pytest.raises(SpomError, match=where):
         LambdaRepformer.from_pretrained(folder)
 
 
-@pytest.mark.xfail(strict=True, raises=Hang, reason="a layer count of 10**6 builds a million layers (minutes, "
-                   "gigabytes) before the weights say the checkpoint has one: src/spom/model/pretrained.py:89 "
-                   "(the config is not checked against the safetensors shapes first)")
-def test_checkpoint_layer_count_is_checked_before_building(checkpoint, tmp_path):
+@pytest.mark.parametrize("field", ["enc_layers", "dec_layers"])
+@pytest.mark.parametrize("attention", ["cross", "self"])
+def test_checkpoint_layer_count_is_checked_before_building(checkpoint, tmp_path, field, attention):
+    # (10**6 layers were built, minutes and gigabytes, before the weights said there was one)
     from spom.model.repformer import LambdaRepformer
 
-    folder = with_config(checkpoint, tmp_path, _set(("preset", "decoder", "enc_layers"), 10**6))
-    with time_limit(3), pytest.raises(SpomError, match="model.safetensors"):
+    def edit(config):
+        config["preset"]["decoder"].update({field: 10**6, "attention": attention})
+
+    folder = with_config(checkpoint, tmp_path, edit)
+    with time_limit(3), pytest.raises(SpomError, match=f"config.json: field 'decoder.{field}' is 1000000, "
+                                                       "but model.safetensors holds 1 layers at most"):
+        LambdaRepformer.from_pretrained(folder)
+
+
+def test_checkpoint_with_one_layer_more_than_its_weights(checkpoint, tmp_path):
+    from spom.model.repformer import LambdaRepformer
+
+    folder = with_config(checkpoint, tmp_path, _set(("preset", "decoder", "attention"), "self"))
+    with pytest.raises(SpomError, match="model.safetensors: weights do not match the checkpoint config "
+                                        r"\(\d+ tensor\(s\) missing"):
         LambdaRepformer.from_pretrained(folder)
 
 
@@ -1308,14 +1326,23 @@ def test_load_with_malformed_validation_backbones_or_temperature(checkpoint, tmp
         Predictor.load(folder, "cpu")
 
 
-@pytest.mark.xfail(strict=True, reason="a format-1 checkpoint whose preset.train is not an object raises "
-                   "AttributeError (.get('unfreeze')): src/spom/model/pretrained.py:79")
-def test_format_1_checkpoint_with_malformed_train(checkpoint, tmp_path):
+@pytest.mark.parametrize("train", [[], None, "adam", 1])
+def test_format_1_checkpoint_with_malformed_train(checkpoint, tmp_path, train):
+    # (raised AttributeError: .get('unfreeze') of a list or None)
     from spom.model.repformer import LambdaRepformer
 
     def edit(config):
         config.update(format_version=1, image_shapes={}, text_shapes={})
-        config["preset"]["train"] = []
+        config["preset"]["train"] = train
 
-    with pytest.raises(SpomError, match="config.json"):
+    with pytest.raises(SpomError, match=r"config.json: field 'preset.train' must be an object"):
         LambdaRepformer.from_pretrained(with_config(checkpoint, tmp_path, edit))
+
+
+@pytest.mark.parametrize("section", ["decoder", "representation", "train"])
+def test_preset_section_that_is_not_an_object(checkpoint, tmp_path, section):
+    from spom.predict import Predictor
+
+    folder = with_config(checkpoint, tmp_path, _set(("preset", section), ["x"]))
+    with pytest.raises(SpomError, match=f"field 'preset.{section}' must be an object"):
+        Predictor.load(folder, "cpu")

@@ -21,6 +21,8 @@ def is_image_file(path: Path) -> bool:
 
 
 def _pil_to_rgb(img: Image.Image, name: str) -> np.ndarray:
+    if img.width < 1 or img.height < 1:  # (PIL makes such images; no file decodes to one)
+        raise SpomError(f"{name}: image of {img.width}x{img.height} pixels has no pixels")
     if img.mode in ("I;16", "I;16B", "I;16L", "I"):
         # 16-bit (or 32-bit int) grayscale: scale the full range down to 8 bits.
         a = np.asarray(img, dtype=np.float64)

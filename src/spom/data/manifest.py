@@ -69,14 +69,17 @@ def _records(path: Path):
             yield n, rec
     elif path.suffix.lower() == ".csv":
         reader = csv.DictReader(io.StringIO(text, newline=""))  # quoted cells may span lines
-        missing = [c for c in REQUIRED if c not in (reader.fieldnames or [])]
-        if missing:
-            raise SpomError(f"{path}: no column {', '.join(missing)} (header: "
-                            f"{', '.join(reader.fieldnames or []) or 'empty'})")
-        for rec in reader:
-            if None in rec:
-                raise SpomError(f"{path} line {reader.line_num}: more cells than header columns")
-            yield reader.line_num, rec
+        try:
+            missing = [c for c in REQUIRED if c not in (reader.fieldnames or [])]
+            if missing:
+                raise SpomError(f"{path}: no column {', '.join(missing)} (header: "
+                                f"{', '.join(reader.fieldnames or []) or 'empty'})")
+            for rec in reader:
+                if None in rec:
+                    raise SpomError(f"{path} line {reader.line_num}: more cells than header columns")
+                yield reader.line_num, rec
+        except csv.Error as e:  # a cell over csv.field_size_limit() (128 KiB), above all
+            raise SpomError(f"{path} line {reader.reader.line_num}: not readable as CSV ({e})") from None
     else:
         raise SpomError(f"{path}: manifest must be .csv or .jsonl")
 
@@ -86,7 +89,11 @@ def _image(value, base: Path, where: str) -> Path:
         raise SpomError(f"{where}: empty image path")
     p = Path(value.strip())
     p = p if p.is_absolute() else base / p
-    if not p.exists():
+    try:
+        found = p.exists()
+    except OSError as e:  # a name too long for the file system (ENAMETOOLONG)
+        raise SpomError(f"{where}: image file not found: {p} ({e.strerror})") from None
+    if not found:
         raise SpomError(f"{where}: image file not found: {p}")
     if p.suffix.lower() not in IMAGE_SUFFIXES:
         raise SpomError(f"{where}: {p.name} is not an image file ({', '.join(sorted(IMAGE_SUFFIXES))})")
@@ -98,7 +105,11 @@ def _image(value, base: Path, where: str) -> Path:
 
 def read_manifest(path, default_split: str = "test") -> list[Row]:
     path = Path(path)
-    if not path.is_file():
+    try:
+        found = path.is_file()
+    except OSError as e:  # a name too long for the file system
+        raise SpomError(f"{path}: manifest not found ({e.strerror})") from None
+    if not found:
         raise SpomError(f"{path}: manifest not found")
     if default_split not in SPLITS:
         raise SpomError(f"--split must be one of {', '.join(SPLITS)} (got {default_split!r})")

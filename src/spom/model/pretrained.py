@@ -13,17 +13,19 @@ loads: its layout is read from the shapes it recorded, in their order.
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import math
 import re
 import shutil
 import tempfile
 from pathlib import Path
 
+import torch
 import torch.nn as nn
 from safetensors.torch import load_file, save
 
 from spom.atomic import json_text, replace_dir, writing
+from spom.data.io import read_json
 from spom.errors import SpomError, require
 from spom.representation.config import RepresentationConfig
 from spom.representation.layout import TokenLayout
@@ -73,7 +75,9 @@ class PretrainedModel(nn.Module):
     @classmethod
     def from_pretrained(cls, path, device="cpu"):
         """A checkpoint folder, a file in it, a run folder holding `checkpoint/`, or a Hub repo
-        id; the model on `device` (auto, cpu, cuda, cuda:N, mps)."""
+        id; the model on `device` (auto, cpu, cuda, cuda:N, mps). The config is checked against
+        the weights' shapes before the model is built: a config from someone else may ask for a
+        million layers or a width of 2**63."""
         from spom.device import resolve_device
 
         device = resolve_device(device)
@@ -83,11 +87,17 @@ class PretrainedModel(nn.Module):
         if not weights.is_file():
             raise SpomError(f"{weights}: missing checkpoint file")
         where = folder / "config.json"
+        v1 = config["format_version"] == 1
         try:
-            decoder = cls.config_class(**config["preset"]["decoder"])
-            rep = RepresentationConfig(**config["preset"]["representation"])
-            if config["format_version"] == 1:  # fine-tuning was a training option then
-                tuned = list(config["preset"]["train"].get("unfreeze", []))
+            preset = config.get("preset")
+            require(isinstance(preset, dict), "preset", "must be an object", preset)
+            for section in ("decoder", "representation", *(("train",) if v1 else ())):
+                require(isinstance(preset.get(section), dict), f"preset.{section}", "must be an object",
+                        preset.get(section))
+            decoder = cls.config_class(**preset["decoder"])
+            rep = RepresentationConfig(**preset["representation"])
+            if v1:  # fine-tuning was a training option then
+                tuned = list(preset["train"].get("unfreeze", []))
                 layout = TokenLayout.from_shapes(config["image_shapes"], config["text_shapes"], rep, tuned)
             else:
                 layout = TokenLayout.from_dict(config["layout"])
@@ -95,18 +105,30 @@ class PretrainedModel(nn.Module):
             raise SpomError(f"{where}: incomplete checkpoint config (field {e})") from None
         except SpomError as e:
             raise SpomError(f"{where}: {e}") from None
+        shapes = _weight_shapes(weights, strip_decoder=v1 and bool(layout.fine_tuned))
+        _check_layer_counts(decoder, shapes, where, weights)
         from spom.backbones import create_backbone
         from spom.backbones.registry import named_by_checkpoint
 
         with named_by_checkpoint(folder):
-            model = cls(decoder, layout, {n: create_backbone(n) for n in layout.fine_tuned})
+            backbones = {n: create_backbone(n) for n in layout.fine_tuned}
+        try:
+            with torch.device("meta"):  # shapes only: nothing is allocated
+                planned = cls(decoder, layout, backbones)
+        except Exception as e:  # torch refuses sizes beyond int64 in several types
+            raise SpomError(f"{where}: describes a model torch cannot build ({type(e).__name__}: "
+                            f"{_first_line(e)})") from None
+        want = {k: tuple(v.shape) for k, v in planned.state_dict().items()}
+        if want != shapes:
+            raise SpomError(f"{weights}: weights do not match the checkpoint config ({_difference(want, shapes)})")
+        model = cls(decoder, layout, backbones)
         try:
             state = load_file(str(weights))
-            if config["format_version"] == 1 and layout.fine_tuned:  # was FineTuned(decoder, nets)
-                state = {k[len("decoder."):] if k.startswith("decoder.") else k: v for k, v in state.items()}
+            if v1 and layout.fine_tuned:  # was FineTuned(decoder, nets)
+                state = {_strip_decoder(k): v for k, v in state.items()}
             model.load_state_dict(state)
         except Exception as e:  # safetensors and torch raise several types for bad files
-            raise SpomError(f"{weights}: weights do not match the checkpoint config ({str(e).splitlines()[0]})") from None
+            raise SpomError(f"{weights}: weights do not match the checkpoint config ({_first_line(e)})") from None
         model.config = config
         model.checkpoint = str(folder)
         return model.to(device).eval()
@@ -122,14 +144,55 @@ class PretrainedModel(nn.Module):
 _WRITTEN = ("format", "format_version", "spom_version", "preset", "layout", "representations")
 
 
+def _first_line(e: Exception) -> str:
+    return (str(e).splitlines() or [""])[0]
+
+
+def _strip_decoder(key: str) -> str:
+    return key[len("decoder."):] if key.startswith("decoder.") else key
+
+
+def _weight_shapes(weights: Path, strip_decoder: bool) -> dict[str, tuple]:
+    """Each tensor's shape from the safetensors header (the tensors themselves are not read)."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(weights), "pt") as f:
+            shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+    except Exception as e:  # safetensors raises several types for a bad header
+        raise SpomError(f"{weights}: not a readable safetensors file ({_first_line(e)})") from None
+    return {_strip_decoder(k) if strip_decoder else k: v for k, v in shapes.items()}
+
+
+_LAYER = re.compile(r"\.layers\.(\d+)\.")  # torch's stacks: encoder.layers.0.self_attn...
+
+
+def _check_layer_counts(decoder, shapes: dict, where: Path, weights: Path) -> None:
+    """The decoder config's layer counts (its *_layers fields) within the deepest layer stack of
+    the weights: building the model even without memory takes time per layer."""
+    deepest = max((int(m.group(1)) + 1 for k in shapes for m in [_LAYER.search(k)] if m), default=0)
+    for f in dataclasses.fields(decoder):
+        n = getattr(decoder, f.name)
+        if f.name.endswith("_layers") and n > deepest:
+            raise SpomError(f"{where}: field 'decoder.{f.name}' is {n}, but {weights.name} holds "
+                            f"{deepest} layers at most")
+
+
+def _difference(want: dict, have: dict) -> str:
+    missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+    if missing:
+        return f"{len(missing)} tensor(s) missing, e.g. {missing[0]}"
+    if extra:
+        return f"{len(extra)} unexpected tensor(s), e.g. {extra[0]}"
+    k = next(k for k in sorted(want) if want[k] != have[k])
+    return f"{k} has shape {list(have[k])}, the config gives {list(want[k])}"
+
+
 def read_config(folder: Path) -> dict:
     path = folder / "config.json"
     if not path.is_file():
         raise SpomError(f"{path}: missing checkpoint file")
-    try:
-        config = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise SpomError(f"{path}: not valid JSON ({e})") from None
+    config = read_json(path)
     if not isinstance(config, dict) or config.get("format") != FORMAT:
         raise SpomError(f"{path}: not a spom checkpoint (no format '{FORMAT}')")
     if config.get("format_version") not in READABLE:

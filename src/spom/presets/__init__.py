@@ -45,6 +45,8 @@ class Preset:
         parts = {}
         for section, cls in SECTIONS.items():
             values = d[section]
+            if not isinstance(values, dict):
+                raise SpomError(f"config field 'preset.{section}' must be an object (got {type(values).__name__})")
             unknown = set(values) - {f.name for f in fields(cls)}
             if unknown:
                 raise SpomError(f"config field(s) {sorted(unknown)} unknown to {cls.__name__}")
