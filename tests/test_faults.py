@@ -294,6 +294,32 @@ def test_the_epoch_log_on_a_full_disk_is_one_line(synthetic_dataset, tmp_path, c
         train_run(read_dataset(synthetic_dataset), tmp_path / "run", tiny_preset(1), cache_dir=cache, progress=False)
 
 
+def _tensorboard_full(monkeypatch, run_folder):
+    """os.write fails as on a full disk for files under RUN/tensorboard/ (the event file's
+    records are written with it)."""
+    real = os.write
+    folder = str(run_folder / "tensorboard") + os.sep
+
+    def write(fd, data):
+        if os.readlink(f"/proc/self/fd/{fd}").startswith(folder):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(os, "write", write)
+
+
+def test_the_tensorboard_log_on_a_full_disk_is_one_line_naming_it(synthetic_dataset, tmp_path, cache, monkeypatch,
+                                                                    capsys):
+    pytest.importorskip("tensorboard")
+    out = tmp_path / "run"
+    _tensorboard_full(monkeypatch, out)
+    code, _, err = run(capsys, "train", "--data", synthetic_dataset, "--out", out, "--cache", cache,
+                       "--preset", preset_file(tmp_path, tiny_preset(1)), "--device", "cpu", "--log-to", "tensorboard")
+    events = list((out / "tensorboard").glob("events.out.tfevents.*"))
+    assert code == 2 and len(events) == 1
+    assert err.strip() == f"spom: error: no space left on device writing {events[0]}"
+
+
 def _tmpfs_shell():
     """A command prefix that runs a shell in its own mount namespace (unprivileged: a user
     namespace too), where a small tmpfs can be mounted; None where the system allows neither."""
@@ -329,6 +355,29 @@ def test_train_onto_a_really_full_tmpfs(synthetic_dataset, tmp_path, cache):
     assert got.stderr.strip().splitlines() == \
         [f"spom: error: no space left on device writing {out / 'run' / 'seed0' / 'checkpoint'}"]
     assert got.stdout.split("LEFT:")[-1].strip() == ""
+
+
+def test_the_tensorboard_log_on_a_really_full_tmpfs(synthetic_dataset, tmp_path, cache):
+    """RUN/tensorboard/ a full tmpfs, the rest of the run on the real disk: one line naming the
+    event file (torch's SummaryWriter printed its writer thread's traceback, then an error naming
+    metrics.jsonl)."""
+    pytest.importorskip("tensorboard")
+    prefix = _tmpfs_shell()
+    if prefix is None:
+        pytest.skip("no mount namespace here to mount a small tmpfs in")
+    tb = tmp_path / "run" / "tensorboard"
+    tb.mkdir(parents=True)
+    cmd = [sys.executable, "-m", "spom.cli", "train", "--data", str(synthetic_dataset), "--out", str(tmp_path / "run"),
+           "--cache", str(cache), "--preset", preset_file(tmp_path, tiny_preset(1)), "--device", "cpu",
+           "--log-to", "tensorboard"]
+    script = (f'mount -t tmpfs -o size=4k tmpfs "{tb}" || exit 99; head -c 8192 /dev/zero > "{tb}/filler" 2>/dev/null; '
+              f'"$@"; rc=$?; echo EVENTS:; ls "{tb}"; exit $rc')
+    got = subprocess.run(prefix + ["sh", "-c", script, "sh", *cmd], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "SPOM_THREADS": "1"})
+    assert got.returncode == 2, got.stderr[-2000:]
+    events = [name for name in got.stdout.split("EVENTS:")[-1].split() if name.startswith("events.out.tfevents.")]
+    assert len(events) == 1
+    assert got.stderr.strip().splitlines() == [f"spom: error: no space left on device writing {tb / events[0]}"]
 
 
 # ---- 4. the cache is an optimisation -------------------------------------------------------------

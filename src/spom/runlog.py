@@ -9,11 +9,16 @@ accuracy, learning rate, seconds) as it ends, and, with `--log-to tensorboard` (
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import os
+import socket
 import sys
+import time
 from pathlib import Path
 
+from spom.atomic import writing
 from spom.errors import SpomError
 
 log = logging.getLogger("spom")
@@ -56,13 +61,7 @@ class EpochLog:
         unknown = [s for s in sinks if s not in SINKS]
         if unknown:
             raise SpomError(f"--log-to {unknown[0]!r}: expected one of {', '.join(SINKS)}")
-        self.tensorboard = None
-        if "tensorboard" in sinks:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                raise SpomError("--log-to tensorboard needs TensorBoard: pip install 'spom[tensorboard]'") from None
-            self.tensorboard = SummaryWriter(str(run / "tensorboard"))
+        self.tensorboard = EventFile(run / "tensorboard") if "tensorboard" in sinks else None
         run.mkdir(parents=True, exist_ok=True)
         self.path = run / "metrics.jsonl"
         self._file = open(self.path, "w", encoding="utf-8")  # a new run starts a new log
@@ -74,11 +73,52 @@ class EpochLog:
             self._file.write(json.dumps(row) + "\n")
             self._file.flush()
             if self.tensorboard is not None:
-                for key in ("loss", "valid_accuracy", "lr", "seconds"):
-                    self.tensorboard.add_scalar(f"{model}/seed{seed}/{key}", record[key], record["epoch"])
+                self.tensorboard.scalars({f"{model}/seed{seed}/{key}": record[key]
+                                          for key in ("loss", "valid_accuracy", "lr", "seconds")}, record["epoch"])
         return write
 
     def close(self) -> None:
         self._file.close()
         if self.tensorboard is not None:
             self.tensorboard.close()
+
+
+class EventFile:
+    """A TensorBoard event file in `folder`, its records written by this thread as they come, so
+    a full disk is a SpomError naming the file where it happens. (torch's SummaryWriter writes from
+    a thread of its own: there a full disk printed that thread's traceback, and the error came
+    out of a later call, where it was taken for metrics.jsonl's.)"""
+
+    def __init__(self, folder: Path):
+        try:
+            from tensorboard.compat.proto.event_pb2 import Event
+            from tensorboard.compat.proto.summary_pb2 import Summary
+            from tensorboard.summary.writer.record_writer import RecordWriter
+        except ImportError:
+            raise SpomError("--log-to tensorboard needs TensorBoard: pip install 'spom[tensorboard]'") from None
+        self._event, self._summary, self._record_writer = Event, Summary, RecordWriter
+        # TensorBoard finds a run's files by this name (as torch's FileWriter makes it)
+        self.path = folder / f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.0"
+        with writing(self.path):
+            folder.mkdir(parents=True, exist_ok=True)
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        self._write([Event(wall_time=time.time(), file_version="brain.Event:2")])
+
+    def scalars(self, values: dict, step: int) -> None:
+        now = time.time()
+        self._write([self._event(wall_time=now, step=step,
+                                 summary=self._summary(value=[self._summary.Value(tag=tag, simple_value=float(v))]))
+                     for tag, v in values.items()])
+
+    def _write(self, events) -> None:
+        buf = io.BytesIO()
+        records = self._record_writer(buf)  # frames each record: length, CRCs
+        for event in events:
+            records.write(event.SerializeToString())
+        data = memoryview(buf.getvalue())
+        with writing(self.path):
+            while data:
+                data = data[os.write(self._fd, data):]
+
+    def close(self) -> None:
+        os.close(self._fd)
