@@ -3,7 +3,8 @@
 Durable too: the file is fsynced before the rename and its folder after, so a power cut leaves
 the old file or the new one, never an empty one in its place (caches, which check what they
 read, skip it). A full, over-quota or read-only disk is a one-line SpomError naming what was
-being written, and no temp file stays behind.
+being written, and no temp file stays behind; one that a killed writer left (its pid is in the
+name) is removed by the next write of that file.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import errno
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 from contextlib import contextmanager, suppress
@@ -43,7 +45,9 @@ def atomic_write_bytes(path, data: bytes, durable: bool = True) -> None:
     path = Path(path)
     with writing(path):
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        _remove_orphans(path)
+        # the writer's pid in the name: a temp file left by a killed writer is known as such
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp")
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
@@ -57,6 +61,30 @@ def atomic_write_bytes(path, data: bytes, durable: bool = True) -> None:
             raise
         if durable:
             _fsync(path.parent)
+
+
+def _remove_orphans(path: Path) -> None:
+    """Delete the temp files of `path` whose writer no longer runs (killed before its rename);
+    another process's write in progress is left alone. POSIX only (os.kill(pid, 0) probes)."""
+    if os.name != "posix":
+        return
+    orphan = re.compile(re.escape(f".{path.name}.") + r"(\d+)\.[a-z0-9_]+\.tmp")
+    with suppress(OSError), os.scandir(path.parent) as entries:
+        for entry in entries:
+            m = orphan.fullmatch(entry.name)
+            if m and not _running(int(m.group(1))):
+                with suppress(OSError):
+                    os.unlink(entry.path)
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # (EPERM: another user's process)
+        pass
+    return True
 
 
 def atomic_write_json(path, obj) -> None:

@@ -101,6 +101,9 @@ class EventFile:
         self.path = folder / f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.0"
         with writing(self.path):
             folder.mkdir(parents=True, exist_ok=True)
+            for old in folder.glob("events.out.tfevents.*"):  # a new run starts a new log, as metrics.jsonl
+                if old.is_file():
+                    old.unlink()
             self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         self._write([Event(wall_time=time.time(), file_version="brain.Event:2")])
 
