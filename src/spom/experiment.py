@@ -8,19 +8,22 @@ from pathlib import Path
 
 import numpy as np
 
+from spom.distributed import from_env, main_first
 from spom.atomic import atomic_write_json, copy_dir, writing
-from spom.device import describe
+from spom.device import describe, resolve_device
 from spom.data.layout import Dataset, fingerprint
 from spom.errors import SpomError
-from spom.evaluate import episode_report, save_report, swap_accuracy
+from spom.evaluate import episode_report, instruction_sensitivity, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
+from spom.features.store import choose_store
 from spom.metrics import mcnemar, mean_std
 from spom.operating import STANDARD, chosen_table, realised_table
 from spom.presets import Preset
-from spom.representation.assemble import episode_features
+from spom.representation.assemble import episode_features, estimated_bytes
 from spom.representation.pool import BackbonePool
 from spom.runlog import EpochLog, log
-from spom.train import fit, predict_logits, probs_from_logits
+from spom.seeds import check_parallel, trained
+from spom.train import predict_logits, probs_from_logits
 
 THRESHOLD = 0.5
 VARIANT_NAMES = {"contrastive": "λ-Repformer", "after_only": "instruction+after",
@@ -38,10 +41,15 @@ def resolve_representation(preset: Preset, ds: Dataset) -> Preset:
 
 
 def load_tables(ds: Dataset, preset: Preset, cache_dir, splits=("train", "valid", "test"), progress=True,
-                pool: BackbonePool | None = None):
+                pool: BackbonePool | None = None, features_in: str = "auto"):
+    """Every split's FeatureTable, in memory or in the feature store under the cache (features_in:
+    auto, memory or disk; spom.features.store)."""
     pool = pool or BackbonePool(preset.representation, preset.train.unfreeze)
     cache = FeatureCache(cache_dir)
-    tables = {s: episode_features(pool, ds.split(s), cache, progress) for s in splits if s in ds.splits}
+    splits = [s for s in splits if s in ds.splits]
+    store = choose_store(features_in, estimated_bytes(pool, sum(len(ds.split(s)) for s in splits)),
+                         cache.root / "tables")
+    tables = {s: episode_features(pool, ds.split(s), cache, progress, store) for s in splits}
     return tables, pool, cache
 
 
@@ -53,9 +61,12 @@ def cost_warning(names: list[str], n_train: int, n_valid: int, epochs: int, seed
 
 
 def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrastive",), cache_dir=None,
-              progress: bool = True, device="cpu", precision: str = "fp32", log_to=()) -> dict:
+              progress: bool = True, device="cpu", precision: str = "fp32", log_to=(),
+              features_in: str = "auto", parallel_seeds: bool = False) -> dict:
     """Train every (variant, seed) on `device` at `precision`; log_to: extra epoch sinks
-    ("tensorboard") besides RUN/metrics.jsonl."""
+    ("tensorboard") besides RUN/metrics.jsonl; features_in: where the feature tables live
+    (auto, memory, disk: load_tables); parallel_seeds: the seeds side by side (spom.seeds).
+    Under torchrun, each model is trained by all the processes together (spom.distributed)."""
     out = Path(out)
     for required in ("train", "valid"):  # say so before any work
         unlabelled = [e.id for e in ds.split(required) if e.label is None]
@@ -63,13 +74,34 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             raise SpomError(f"{ds.root}: {required} episode {unlabelled[0]} has no label "
                             "('succeeded' is null); unlabelled data serves predict and eval --no-labels")
     preset = resolve_representation(preset, ds)
+    group = from_env(resolve_device(device))  # under torchrun: one of several processes
+    if group is not None:
+        device = group.device
+    if parallel_seeds:  # said before any work
+        check_parallel(preset.train, group)
     pool = BackbonePool(preset.representation, preset.train.unfreeze, device=device, precision=precision)
     if preset.train.unfreeze:
         pool.check_fine_tunable()
         log.warning(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
                          preset.train.epochs, len(seeds)))
-    tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress, pool=pool)
-    log.info(f"device: {describe(pool.device, precision)}")
+    with main_first(group):
+        tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress and (group is None or group.main),
+                                          pool=pool, features_in=features_in)
+    train_tasks = [e.task for e in ds.split("train")]
+
+    def models(variant, on_epoch=None):  # (seed, model, history) of each seed, in order
+        return trained(dataclasses.replace(preset.decoder, variant=variant), preset.train, tables["train"],
+                       tables["valid"], train_tasks, seeds, parallel=parallel_seeds, device=pool.device,
+                       desc=VARIANT_NAMES[variant], pool=pool, precision=precision, group=group,
+                       progress=progress and (group is None or group.main), on_epoch=on_epoch)
+
+    if group is not None and not group.main:  # the same models, in the same order; process 0 writes
+        for variant in variants:
+            for _ in models(variant):
+                pass
+        return {}
+    log.info(f"device: {describe(pool.device, precision)}"
+             + (f" × {group.world} processes (torchrun)" if group is not None else ""))
     st = cache.stats
     log.info(f"features: {st['hits']} cache hits, {st['misses']} computed"
              + (f", {st['reused']} reused within this run" if st["reused"] else "")
@@ -78,12 +110,12 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
         missing = sum(t.narratives_missing for t in tables.values())
         log.info(f"narratives: {missing} of {2 * sum(len(t) for t in tables.values())} images have none "
             "(narrative missing: zero NR features)")
-    train_tasks = [e.task for e in ds.split("train")]
     test_eps = ds.splits.get("test")
     meta_base = {"backbones": pool.ids(),
                  "dataset": {"root": str(ds.root), "fingerprint": fingerprint(ds)}}
     summary = {"preset": preset.name, "representations": preset.representation.used(preset.train.unfreeze),
-               "device": describe(pool.device, precision), "seeds": list(seeds), "models": {}}
+               "device": describe(pool.device, precision), "processes": 1 if group is None else group.world,
+               "seeds": list(seeds), "models": {}}
     with writing(out / "metrics.jsonl"):
         epochs = EpochLog(out, log_to)
     try:
@@ -93,11 +125,8 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             vpreset = dataclasses.replace(preset, decoder=decoder)
             vdir = out if variant == "contrastive" else out / variant
             runs = []
-            for seed in seeds:
+            for seed, model, hist in models(variant, lambda seed, variant=variant: _logged(epochs, variant, seed)):
                 tcfg = dataclasses.replace(preset.train, seed=seed)
-                model, hist = fit(decoder, tcfg, tables["train"], tables["valid"], train_tasks, progress,
-                                  desc=f"{VARIANT_NAMES[variant]} seed {seed}", pool=pool, device=pool.device,
-                                  precision=precision, on_epoch=_logged(epochs, variant, seed))
                 run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
                        "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
                 valid = validation_scores(model, tables["valid"], hist["temperature"], precision)
@@ -108,7 +137,10 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                                               hist["temperature"])
                     points = realised_table(STANDARD, valid["label"], valid["p_success"],
                                             [e.label for e in test_eps], probs)
-                    run["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points})
+                    sensitivity = instruction_sensitivity(model, tables["test"], [e.task for e in test_eps],
+                                                          hist["temperature"], THRESHOLD, precision)
+                    run["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points,
+                                                                               "instruction_sensitivity": sensitivity})
                     test_probs[variant, seed] = probs
                 ckpt = model.save_pretrained(vdir / f"seed{seed}" / "checkpoint",
                                              dataclasses.replace(vpreset, train=tcfg).to_dict(),
@@ -127,6 +159,10 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
                 swaps = [swap_accuracy(r["test"]) for r in runs]
                 if None not in swaps:
                     entry["test_swap_accuracy"] = mean_std(swaps)
+                sens = [r["test"]["instruction_sensitivity"] for r in runs]
+                if all(x["n"] for x in sens):
+                    entry["test_instruction_sensitivity"] = {k: mean_std([x[k] for x in sens])
+                                                             for k in ("mean_drop", "flip_rate")}
                 entry["selected_test"] = best["test"]
                 save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
             summary["models"][variant] = entry

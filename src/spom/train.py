@@ -15,8 +15,10 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from spom.distributed import sum_gradients, total_over_processes, whole_batch_norm
 from spom.device import autocast, resolve_device
 from spom.errors import SpomError, require
+from spom.features.extract import prefetched
 from spom.model.repformer import DecoderConfig, LambdaRepformer
 from spom.representation.assemble import FeatureTable
 from spom.representation.pool import BackbonePool
@@ -82,16 +84,20 @@ def on_device(inputs: tuple, device: torch.device) -> tuple:
 
 @torch.no_grad()
 def predict_logits(model: LambdaRepformer, table: FeatureTable, batch_size: int | None = None,
-                   precision: str = "fp32") -> torch.Tensor:
-    """Logits of every sample, on the CPU, computed on the model's device."""
+                   precision: str = "fp32", rows: torch.Tensor | None = None,
+                   instr: torch.Tensor | None = None) -> torch.Tensor:
+    """Logits of every sample (or of `rows`, optionally paired with other instructions `instr`),
+    on the CPU, computed on the model's device."""
     if batch_size is None:  # pixels run through a backbone: smaller batches bound the memory
         batch_size = 32 if table.layout.fine_tuned else 256
+    rows = torch.arange(len(table)) if rows is None else rows
     model.eval()
     device = model.device
     out = []
-    for i in range(0, len(table), batch_size):
+    for i in range(0, len(rows), batch_size):
+        batch = table.batch(rows[i:i + batch_size], None if instr is None else instr[i:i + batch_size])
         with autocast(device, precision):
-            logits = model(*on_device(table.batch(torch.arange(i, min(i + batch_size, len(table)))), device))
+            logits = model(*on_device(batch, device))
         out.append(logits.float().cpu())
     return torch.cat(out) if out else torch.zeros(0, 2)
 
@@ -148,18 +154,42 @@ def make_model(decoder: DecoderConfig, table: FeatureTable, pool: BackbonePool |
     return LambdaRepformer(decoder, table.layout, backbones)
 
 
+def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generator, candidates) -> list:
+    """One epoch's batches in training order: (sample indices, instruction indices), targets. A
+    fraction cfg.swap_augment of the successes get one of their swap candidates' instructions
+    and the label failure."""
+    order = torch.from_numpy(rng.permutation(len(train)))
+    out = []
+    for start in range(0, len(order), cfg.batch_size):
+        idx = order[start:start + cfg.batch_size]
+        if len(idx) < 2:  # BatchNorm needs two samples
+            continue
+        instr = train.instr_idx[idx].clone()
+        target = train.labels[idx].clone()
+        if candidates is not None:
+            for j, i in enumerate(idx.tolist()):
+                if target[j] == 1 and candidates[i] and rng.random() < cfg.swap_augment:
+                    instr[j] = candidates[i][rng.integers(len(candidates[i]))]
+                    target[j] = 0
+        out.append(((idx, instr), target))
+    return out
+
+
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
         train_tasks: list[str | None], progress: bool = True, desc: str = "train",
         pool: BackbonePool | None = None, device="cpu", precision: str = "fp32",
-        on_epoch=None) -> tuple[LambdaRepformer, dict]:
+        on_epoch=None, group=None) -> tuple[LambdaRepformer, dict]:
     """Train one model on `device` at `precision`; returns the best-validation-accuracy model
     and its history. With fine-tuned backbones, the tables hold their pixels and the pool
-    supplies the backbones. on_epoch(record) is called after every epoch (metrics.jsonl)."""
+    supplies the backbones. on_epoch(record) is called after every epoch (metrics.jsonl).
+    group: this process's spom.distributed.Group when several train the model together."""
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     device = resolve_device(device)
     model = make_model(decoder, train, pool).to(device)  # initialised on the CPU: the same weights anywhere
+    if group is not None:
+        whole_batch_norm(model)
     opt = make_optimizer(model, cfg)
     # fp16 gradients underflow without loss scaling; bf16 and fp32 need none.
     scaler = torch.amp.GradScaler(device.type, enabled=precision == "fp16")
@@ -170,7 +200,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     s = cfg.swap_augment
     counts = torch.tensor([n_neg + s * n_pos, (1 - s) * n_pos]).clamp(min=1.0)
     weights = (counts.sum() / counts).to(device)
-    candidates = swap_candidates(train, train_tasks) if s > 0 else None
+    candidates = swap_candidates(train, train_tasks) if cfg.swap_augment > 0 else None
     best = {"valid_accuracy": -1.0, "epoch": -1}
     best_state = None
     history = []
@@ -178,27 +208,30 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     for epoch in bar:
         started = time.perf_counter()
         model.train()
-        order = torch.from_numpy(rng.permutation(len(train)))
         total = 0.0
-        for start in range(0, len(order), cfg.batch_size):
-            idx = order[start:start + cfg.batch_size]
-            if len(idx) < 2:  # BatchNorm needs two samples
-                continue
-            instr = train.instr_idx[idx].clone()
-            target = y[idx].clone()
-            if candidates is not None:
-                for j, i in enumerate(idx.tolist()):
-                    if target[j] == 1 and candidates[i] and rng.random() < s:
-                        instr[j] = candidates[i][rng.integers(len(candidates[i]))]
-                        target[j] = 0
+        # The next batch's features are read (from the feature store: disk) while this one trains.
+        batches = epoch_batches(train, cfg, rng, candidates)
+        if group is not None:  # this process's slice of each batch (every slice non-empty)
+            batches = [((idx[group.share(len(idx))], instr[group.share(len(idx))]), (target, group.share(len(idx))))
+                       for (idx, instr), target in batches if len(idx) >= group.world]
+        for ((idx, _), target), inputs in prefetched(batches, lambda b: train.batch(*b[0])):
             with autocast(device, precision):
-                logits = model(*on_device(train.batch(idx, instr), device))
-                loss = F.cross_entropy(logits.float(), target.to(device), weight=weights)
+                logits = model(*on_device(inputs, device))
+                if group is None:
+                    loss = F.cross_entropy(logits.float(), target.to(device), weight=weights)
+                else:  # the whole batch's weighted mean: this slice's weighted sum over all weights
+                    whole, mine = target[0].to(device), target[1]
+                    loss = F.cross_entropy(logits.float(), whole[mine], weight=weights, reduction="sum") \
+                        / weights[whole].sum()
             opt.zero_grad()
             scaler.scale(loss).backward()
+            if group is not None:
+                sum_gradients(model)
             scaler.step(opt)
             scaler.update()
-            total += loss.item() * len(idx)
+            total += loss.item() * (len(idx) if group is None else len(target[0]))
+        if group is not None:
+            total = total_over_processes(total, device)
         if not math.isfinite(total):  # the weights are NaN from here on: nothing left to select
             raise SpomError(f"{desc}: training diverged (loss {total / len(train)} in epoch {epoch}); "
                             f"lower train.lr (now {cfg.lr})")
