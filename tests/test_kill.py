@@ -9,7 +9,6 @@ with SIGKILL there (no handler, no cleanup), so each point is the same on every 
 
 from __future__ import annotations
 
-import json
 import os
 import random
 import subprocess
@@ -165,15 +164,9 @@ def test_the_entries_a_killed_run_left_are_the_uninterrupted_runs(setup, rerun):
 
 
 def test_a_rerun_after_a_kill_ends_as_the_uninterrupted_run(setup, rerun):
-    out, cache, left = rerun
+    out, cache, _ = rerun
     reference = setup["features"]
-    differ = sorted(p for p, arrays in _entries(cache).items() if not _same_arrays(arrays, reference[p]))
-    if differ:
-        # Only the features the rerun computed itself, in other batches than the uninterrupted run
-        # (features/extract.py's encode_cached batches the cache misses only); whether float16
-        # rounding then differs depends on the CPU's kernels. Not promised until that changes.
-        assert not set(differ) & set(left)
-        pytest.xfail(f"{len(differ)} feature(s) the rerun computed in other batches differ in rounding")
+    assert [p for p, arrays in _entries(cache).items() if not _same_arrays(arrays, reference[p])] == []
     files, want = _files(out), _files(setup["root"] / "reference")
     assert sorted(files) == sorted(want)
     for name, data in files.items():
@@ -191,13 +184,9 @@ def test_two_evals_at_once_on_one_cache_agree_and_leave_it_whole(setup, tmp_path
     for p in procs:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-2000:]
-    a, b = (json.loads((tmp_path / f"eval{i}" / "report.json").read_text()) for i in range(2))
-    # Each process encodes the images it finds missing, in batches of those; one that found some
-    # of the other's entries encodes the rest in other batches, which changes float16 rounding
-    # (features/extract.py): so the scores agree to rounding, every count exactly.
-    smooth = ("ece", "brier", "auroc")
-    assert {k: v for k, v in a.items() if k not in smooth} == {k: v for k, v in b.items() if k not in smooth}
-    assert [a[k] for k in smooth] == pytest.approx([b[k] for k in smooth], abs=1e-3)
+    # byte for byte, whichever of them computed an entry first: features are computed in fixed
+    # batches, whatever the cache held when a process looked
+    assert (tmp_path / "eval0" / "report.json").read_bytes() == (tmp_path / "eval1" / "report.json").read_bytes()
     assert _leftovers(cache) == []
     model = spom.load(checkpoint)
     whole = FeatureCache(cache)
