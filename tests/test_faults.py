@@ -657,3 +657,16 @@ def test_openais_own_archives_load_from_a_checkpoint(trained_run, torchscript, t
     monkeypatch.delenv("SPOM_TRUST_TORCHSCRIPT", raising=False)
     monkeypatch.setitem(clip_resnet.OPENAI_SHA256, hashlib.sha256(torchscript.read_bytes()).hexdigest(), "tiny")
     spom.load(bad, device="cpu")
+
+
+def test_atomic_writes_get_the_mode_a_plain_open_gives(tmp_path):
+    """Reports are for people to open: not the 0600 of a temp file, but 0666 less the umask."""
+    import os
+    import stat
+
+    from spom.atomic import atomic_write_json
+
+    atomic_write_json(tmp_path / "r.json", {"a": 1})
+    with open(tmp_path / "plain", "w"):
+        pass
+    assert stat.S_IMODE(os.stat(tmp_path / "r.json").st_mode) == stat.S_IMODE(os.stat(tmp_path / "plain").st_mode)

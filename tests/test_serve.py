@@ -211,6 +211,7 @@ def test_concurrent_clients_get_their_own_answers(client, local, synthetic_datas
 
 @pytest.mark.parametrize("body, field, words", [
     (b"{not json", "body", "malformed JSON"),
+    (b"[" * 100_000, "body", "malformed JSON"),  # nested too deep for Python's parser
     (b"[1, 2]", "body", "JSON object"),
     (json.dumps({"before": "", "after": ""}).encode(), "instruction", "missing"),
     (json.dumps({"instruction": "  ", "before": "", "after": ""}).encode(), "instruction", "non-empty"),

@@ -10,6 +10,7 @@ name) is removed by the next write of that file.
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import math
 import os
@@ -49,6 +50,8 @@ def atomic_write_bytes(path, data: bytes, durable: bool = True) -> None:
         # the writer's pid in the name: a temp file left by a killed writer is known as such
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp")
         try:
+            if hasattr(os, "fchmod"):  # mkstemp makes it 0600: give it the mode open() would
+                os.fchmod(fd, 0o666 & ~_umask())
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
                 if durable:
@@ -61,6 +64,14 @@ def atomic_write_bytes(path, data: bytes, durable: bool = True) -> None:
             raise
         if durable:
             _fsync(path.parent)
+
+
+@functools.cache
+def _umask() -> int:
+    """The process's umask, read once (the only portable way sets it and puts it back)."""
+    mask = os.umask(0o22)
+    os.umask(mask)
+    return mask
 
 
 def _remove_orphans(path: Path) -> None:

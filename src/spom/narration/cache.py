@@ -60,7 +60,7 @@ class NarrativeCache:
             entry = json.loads(path.read_text())
             ok = entry.get("narrator") == narrator_id and (
                 (isinstance(entry.get("text"), str) and entry["text"].strip()) or isinstance(entry.get("error"), str))
-        except (OSError, UnicodeDecodeError, ValueError, AttributeError):  # a folder too: IsADirectoryError
+        except (OSError, UnicodeDecodeError, ValueError, AttributeError, RecursionError):  # a folder: IsADirectoryError
             ok = False
         if not ok:
             try:

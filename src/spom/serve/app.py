@@ -252,7 +252,7 @@ def create_app(predictor, config: ServeConfig | None = None, model_name: str = "
             raise RequestError(415, "Content-Type", f"expected application/json or multipart/form-data, got {ctype}")
         try:
             obj = json.loads(bytes(body))
-        except (ValueError, UnicodeDecodeError) as e:
+        except (ValueError, UnicodeDecodeError, RecursionError) as e:  # RecursionError: nested too deep
             raise RequestError(400, "body", f"malformed JSON ({e})") from None
         if not isinstance(obj, dict):
             raise RequestError(400, "body", f"expected a JSON object, got {type(obj).__name__}")
