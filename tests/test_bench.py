@@ -1,0 +1,194 @@
+"""`spom bench` end to end on the synthetic dataset (a success turns the after image's top half
+white: learnable) with a tiny preset and two seeds: the table files agree with the cell files,
+a rerun trains nothing, judge rows run against a loopback server and are "not run" without one,
+and the paired statistics hold what they promise."""
+
+import csv
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from conftest import preset_file, run, tiny_preset, write_synthetic
+from fake_api import FakeAPI
+from spom.bench.stats import paired_bootstrap_ci
+
+API_ENV = ("OPENAI_API_KEY", "OPENAI_BASE_URL", "GEMINI_API_KEY", "GOOGLE_API_KEY", "GEMINI_BASE_URL")
+
+
+def table_toml(url: str) -> str:
+    return f'''title = "test table"
+
+[[row]]
+name = "λ-Repformer"
+
+[[row]]
+name = "instruction only"
+variant = "instruction_only"
+
+[[row]]
+name = "majority"
+baseline = "majority"
+
+[[row]]
+name = "xiao"
+baseline = "xiao"
+
+[[row]]
+name = "GPT-4V offline"
+baseline = "judge:openai:gpt-4o"
+
+[[row]]
+name = "GPT-4V loopback"
+baseline = "judge:openai:loopback-vlm"  # another model: its cached answers are not gpt-4o's
+base_url = "{url}"
+'''
+
+
+def sees_success(req) -> bool:
+    from test_judges import sees_success as perfect
+
+    return perfect(req)
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    """The table run once (a loopback server answering like a perfect model), then rerun."""
+    root = tmp_path_factory.mktemp("bench")
+    data = write_synthetic(root / "data", counts=(("train", 48), ("valid", 16), ("test", 24)))
+    preset = preset_file(root, dataclasses.replace(tiny_preset(epochs=4), name="tiny"))
+    out = root / "out"
+    with pytest.MonkeyPatch.context() as mp, FakeAPI() as api:
+        for name in API_ENV:  # no developer key may leak in: the offline judge must stay offline
+            mp.delenv(name, raising=False)
+        api.answers = lambda req: "True" if sees_success(req) else "False"
+        table = root / "table.toml"
+        table.write_text(table_toml(api.url))
+        argv = ["bench", table, "--data", data, "--seeds", 2, "--out", out, "--cache", root / "cache",
+                "--preset", preset]
+        yield {"root": root, "data": data, "out": out, "argv": argv, "api": api, "preset": preset}
+
+
+@pytest.fixture(scope="module")
+def first(bench):
+    from spom.cli import main
+
+    code = main([str(a) for a in bench["argv"]])
+    assert code == 0
+    return json.loads((bench["out"] / "table.json").read_text())
+
+
+def rows(summary):
+    return {r["name"]: r for r in summary["rows"]}
+
+
+def test_table_files_agree_with_the_cell_files(bench, first):
+    out = bench["out"]
+    for f in ("table.md", "table.csv", "table.json", "table.png"):
+        assert (out / f).is_file()
+    assert (out / "table.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "table.md").read_text()
+    with open(out / "table.csv") as f:
+        by_name = {r["row"]: r for r in csv.DictReader(f)}
+    ran = [r for r in first["rows"] if r["status"] == "ok"]
+    assert {r["name"] for r in ran} == {"λ-Repformer", "instruction only", "majority", "xiao", "GPT-4V loopback"}
+    for r in ran:
+        cells = [json.loads((out / c).read_text()) for c in r["cells"]]
+        assert [c["seed"] for c in cells] == [0, 1]
+        accs = [float(np.mean(c["correct"])) for c in cells]
+        assert r["accuracy"]["values"] == pytest.approx(accs)
+        assert float(by_name[r["name"]]["accuracy_mean"]) == pytest.approx(np.mean(accs), abs=1e-6)
+        assert f"| {r['name']} | {100 * np.mean(accs):.2f} ± {100 * np.std(accs, ddof=1):.2f} |" in md
+        for c in cells:  # the cell keeps every test episode's P(success), and its decision
+            assert len(c["p_success"]) == len(c["episodes"]) == c["metrics"]["n"] == 24
+    lam = rows(first)["λ-Repformer"]
+    assert lam["sensitivity_mean_drop"] is not None and "instruction_swap" in lam["per_failure_mode"]
+    assert "Accuracy % per failure mode" in md
+
+
+def test_a_judge_without_a_server_is_not_run_and_says_why(bench, first):
+    r = rows(first)["GPT-4V offline"]
+    assert r["status"] == "not run" and "OPENAI_API_KEY" in r["reason"]
+    assert "accuracy" not in r  # never filled in
+    assert f"| GPT-4V offline | not run: {r['reason']}" in (bench["out"] / "table.md").read_text()
+    assert not (bench["out"] / "cells" / "GPT-4V-offline").exists()
+
+
+def test_a_judge_against_the_loopback_server_runs(bench, first):
+    r = rows(first)["GPT-4V loopback"]
+    assert r["status"] == "ok" and r["accuracy"]["mean"] == 1.0  # the server answers like a perfect model
+    assert len(bench["api"].requests) == 24  # one per test episode: the second seed reads the cache
+
+
+def test_xiao_beats_majority_on_a_learnable_rule(first):
+    r = rows(first)
+    majority = r["majority"]
+    assert majority["accuracy"]["std"] == 0.0 and majority["auroc"]["mean"] == 0.5
+    assert r["xiao"]["accuracy"]["mean"] > majority["accuracy"]["mean"]
+
+
+def test_each_row_is_compared_with_the_best_row(first):
+    best = first["best"]
+    assert best == max((r for r in first["rows"] if r["status"] == "ok"), key=lambda r: r["accuracy"]["mean"])["name"]
+    for r in first["rows"]:
+        if r["status"] != "ok":
+            continue
+        v = r["vs_best"]
+        lo, hi = v["bootstrap"]["ci95"]
+        assert lo <= v["bootstrap"]["difference"] <= hi
+        assert v["bootstrap"]["difference"] == pytest.approx(r["accuracy"]["mean"] - rows(first)[best]["accuracy"]["mean"])
+        assert v["mcnemar"]["n"] == 2 * 24  # pooled over the two seeds
+        if r["name"] == best:
+            assert (lo, hi) == (0.0, 0.0) and v["mcnemar"]["p_value"] == 1.0
+
+
+def test_a_rerun_trains_nothing(bench, first, capsys):
+    cells = sorted((bench["out"] / "cells").rglob("*.json"))
+    assert len(cells) == 10
+    before = {p: p.stat().st_mtime_ns for p in cells}
+    asked = len(bench["api"].requests)
+    code, out, err = run(capsys, *bench["argv"])
+    assert code == 0, err
+    assert {p: p.stat().st_mtime_ns for p in cells} == before
+    assert out.count("cached") == 10 and "epoch" not in out
+    assert len(bench["api"].requests) == asked
+    assert json.loads((bench["out"] / "table.json").read_text())["rows"] == first["rows"]
+
+
+def test_paired_bootstrap_ci():
+    rng = np.random.default_rng(1)
+    a = rng.random((3, 50)) < 0.8
+    b = rng.random((3, 50)) < 0.6
+    ci = paired_bootstrap_ci(a, b)
+    assert ci["ci95"][0] <= ci["difference"] <= ci["ci95"][1]
+    assert ci["difference"] == pytest.approx(a.mean() - b.mean())
+    assert paired_bootstrap_ci(a, a)["ci95"] == [0.0, 0.0]
+    assert paired_bootstrap_ci(a, b) == ci  # a fixed seed: the same interval every time
+
+
+def test_the_slots_table_says_what_the_preset_lacks(bench, capsys, tmp_path):
+    code, out, err = run(capsys, "bench", "slots", "--data", bench["data"], "--seeds", 1, "--out", tmp_path / "o",
+                         "--cache", bench["root"] / "cache", "--preset", bench["preset"])
+    assert code == 0, err
+    r = rows(json.loads((tmp_path / "o" / "table.json").read_text()))
+    assert r["SR only"]["status"] == "ok"
+    for name in ("SR+AR+NR", "SR+AR", "AR only", "AR+NR"):
+        assert r[name]["status"] == "not run" and "no AR source" in r[name]["reason"]
+    assert "narratives" in r["SR+NR"]["reason"] and "narratives" in r["NR only"]["reason"]
+    assert "SR+AR: not run: not available in this preset" in out
+
+
+@pytest.mark.parametrize("text, names", [
+    ('[[row]]\nname = "a"\nvariant = "nope"\n', "'variant'"),
+    ('[[row]]\nname = "a"\nbaseline = "majority"\nslots = ["sr"]\n', "'slots'"),
+    ('[[row]\nname = "a"\n', "invalid TOML"),
+    ('[[row]]\nbaseline = "xiao"\n', "'name'"),
+])
+def test_a_malformed_table_is_one_line_naming_the_file_and_field(bench, capsys, tmp_path, text, names):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    code, out, err = run(capsys, "bench", path, "--data", bench["data"], "--out", tmp_path / "o")
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and str(path) in err and names in err
+    assert not (tmp_path / "o").exists()
