@@ -184,6 +184,8 @@ def test_the_slots_table_says_what_the_preset_lacks(bench, capsys, tmp_path):
     ('[[row]]\nname = "a"\nbaseline = "majority"\nslots = ["sr"]\n', "'slots'"),
     ('[[row]\nname = "a"\n', "invalid TOML"),
     ('[[row]]\nbaseline = "xiao"\n', "'name'"),
+    ('[[row]]\nname = "a"\nbaseline = "judge:nope:m"\n', "'baseline'"),
+    ('[[row]]\nname = "a"\nset = ["decoder.nope=1"]\n', "decoder.nope"),
 ])
 def test_a_malformed_table_is_one_line_naming_the_file_and_field(bench, capsys, tmp_path, text, names):
     path = tmp_path / "bad.toml"
@@ -192,3 +194,20 @@ def test_a_malformed_table_is_one_line_naming_the_file_and_field(bench, capsys, 
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and str(path) in err and names in err
     assert not (tmp_path / "o").exists()
+
+
+def test_the_built_in_tables_load_and_sr_backbones_follows_the_preset():
+    from spom.bench.runner import expand
+    from spom.bench.tables import load_table, table_names
+
+    assert table_names() == ["baselines", "slots", "attention", "unfrozen", "sr-backbones"]
+    baselines = [r.name for r in load_table("baselines").rows]
+    assert baselines[:5] == ["λ-Repformer", "instruction+after", "instruction only", "majority class",
+                             "Xiao et al. style"]
+    sr = [r.name for r in expand(load_table("sr-backbones"), "offline").rows]
+    assert sr == ["SR = efficientnet-lite0:pooled", "SR = efficientnet-lite0:grid", "SR = all of them"]
+
+
+def test_the_output_is_never_written_into_the_dataset(bench, capsys):
+    code, out, err = run(capsys, "bench", "baselines", "--data", bench["data"], "--out", bench["data"] / "bench")
+    assert code == 2 and "inside the input folder" in err

@@ -234,6 +234,15 @@ def run_table(bench: Bench, table: Table, seeds: list[int]) -> dict:
             raise SpomError(f"{bench.ds.root}: {split} has unlabelled episodes ('succeeded' is null); "
                             "a bench is scored against labels")
     results = {r.name: {"row": r, "cells": []} for r in table.rows}
+    for row in table.rows:  # a row's bad preset or `set` is an error before any cell runs
+        if row.kind in ("model", "xiao"):
+            try:
+                row_preset(bench, table, row)
+            except NotRun as e:
+                results[row.name]["not_run"] = str(e)
+                log.warning(f"{row.name}: not run: {e}")
+            except SpomError as e:
+                raise SpomError(f"{table.source or table.name}: row {row.name!r}: {e}") from None
     cells = [(r, s) for r in table.rows for s in seeds]
     for row, seed in tqdm(cells, desc=f"bench {table.name}", unit="cell", disable=None if bench.progress else True):
         entry = results[row.name]

@@ -62,6 +62,7 @@ class Table:
     rows: list[Row]
     title: str = ""
     preset: str | None = None
+    source: str = ""  # "table file X.toml" or "built-in table 'slots'": where errors point
 
 
 BUILTIN = {
@@ -156,7 +157,7 @@ def parse_table(data: dict, name: str, where: str) -> Table:
         if r.slug in seen:
             raise SpomError(f"{where}: rows {seen[r.slug]!r} and {r.name!r} share the name (folder {r.slug!r})")
         seen[r.slug] = r.name
-    return Table(data.get("name", name), parsed, data.get("title", ""), data.get("preset"))
+    return Table(data.get("name", name), parsed, data.get("title", ""), data.get("preset"), where)
 
 
 def _row(d: dict, where: str) -> Row:
@@ -169,7 +170,7 @@ def _row(d: dict, where: str) -> Row:
         known = MODEL_KEYS
     elif baseline in BASELINES:
         known = {"name", "baseline"}
-    elif isinstance(baseline, str) and baseline.startswith("judge:") and len(baseline) > 6:
+    elif isinstance(baseline, str) and re.fullmatch(r"judge:(openai|gemini|hf):.+", baseline):
         known = JUDGE_KEYS
     else:
         raise SpomError(f"{where}: field 'baseline' must be majority, xiao or judge:<backend>:<model> "
