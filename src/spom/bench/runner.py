@@ -226,7 +226,8 @@ def run_cell(bench: Bench, table: Table, row: Row, seed: int) -> dict:
 
 def run_table(bench: Bench, table: Table, seeds: list[int]) -> dict:
     """{row name: {"row", "cells": [...]} or {"row", "not_run": reason}}, in the table's order.
-    A row that cannot run is skipped (one log line) at its first cell; nothing is filled in."""
+    A row that cannot run is skipped at its first cell (the command says why, one line a row);
+    nothing is filled in."""
     for split in ("train", "valid", "test"):
         if not bench.ds.split(split):
             raise SpomError(f"{bench.ds.root}: a bench needs train, valid and test splits; '{split}' holds no episode")
@@ -239,8 +240,7 @@ def run_table(bench: Bench, table: Table, seeds: list[int]) -> dict:
             try:
                 row_preset(bench, table, row)
             except NotRun as e:
-                results[row.name]["not_run"] = str(e)
-                log.warning(f"{row.name}: not run: {e}")
+                results[row.name]["not_run"] = str(e)  # said once, in the command's summary
             except SpomError as e:
                 raise SpomError(f"{table.source or table.name}: row {row.name!r}: {e}") from None
     cells = [(r, s) for r in table.rows for s in seeds]
@@ -253,5 +253,4 @@ def run_table(bench: Bench, table: Table, seeds: list[int]) -> dict:
         except NotRun as e:
             entry["not_run"] = str(e)
             entry["cells"] = []
-            log.warning(f"{row.name}: not run: {e}")
     return results
