@@ -113,7 +113,7 @@ def test_every_import_is_declared_and_every_declaration_imported():
     modules = imported_modules()
     assert {"torch", "numpy", "PIL", "metaworld", "pyarrow", "av", "crc32c"} <= set(modules)  # really read
     dists = {m: canonicalize_name(DISTRIBUTION.get(m, m)) for m in modules}
-    runtime = declared(["sim", "robot", "serve"])
+    runtime = declared(["sim", "robot", "serve", "ray"])
     missing = {m: f for m, f in modules.items() if dists[m] not in runtime}
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
     unused = runtime - set(dists.values()) - set(NOT_IMPORTED)

@@ -77,10 +77,10 @@ def test_no_import_cycle_inside_spom():
 
 
 def test_the_method_reads_bottom_up():
-    """data → backbones → features (cache) → narration → representation → model → train / evaluate → cli: no
-    layer imports one above it."""
+    """data → backbones → features (cache) → narration → representation → model → train / evaluate →
+    passes → cli: no layer imports one above it."""
     order = ["spom.data", "spom.backbones", "spom.features", "spom.narration", "spom.representation",
-             "spom.model", "spom.train", "spom.presets", "spom.experiment", "spom.serve", "spom.cli"]
+             "spom.model", "spom.train", "spom.presets", "spom.experiment", "spom.passes", "spom.serve", "spom.cli"]
 
     def layer(module):
         hits = [i for i, p in enumerate(order) if module == p or module.startswith(p + ".")]

@@ -11,7 +11,7 @@ from spom.version import __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from spom.cli import data, demo, evaluate, narrate, predict, push, serve, train, video
+    from spom.cli import data, demo, evaluate, features, label, narrate, predict, push, serve, train, video
 
     p = argparse.ArgumentParser(prog="spom", description="Success prediction for robot manipulation "
                                 "(Contrastive λ-Repformer).")
@@ -19,7 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING or ERROR")
     p.add_argument("--version", action="version", version=f"spom {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
-    for command in (data, train, evaluate, predict, video, serve, narrate, demo, push):
+    for command in (data, train, evaluate, predict, video, serve, narrate, features, label, demo, push):
         command.register(sub)
     return p
 
