@@ -43,8 +43,8 @@ def pass_args(q) -> None:
                         "defaults to 1 with --ray)")
 
 
-def pass_settings(a) -> dict:
-    """The checked --shard / --batch / --ray-* values, before any work."""
+def check_pass_args(a) -> tuple[int, int]:
+    """The checked --shard (as (I, N)), --batch and --ray-* values, before any work."""
     from spom.passes.shard import parse_shard
 
     at_least("--batch", a.batch, 1)
@@ -53,7 +53,26 @@ def pass_settings(a) -> dict:
             at_least(flag, value, 1)
             if a.ray is None:
                 raise SpomError(f"{flag}: only with --ray")
-    return {"shard": parse_shard(a.shard), "splits": split_csv(a.splits)}
+    return parse_shard(a.shard)
+
+
+def selection(a, ds, shard: tuple[int, int]) -> tuple[list, list, range]:
+    """(every selected episode, their chunks, this shard's chunk indices); no episode at all is
+    an error, an empty shard (N above the number of chunks) is not."""
+    from spom.passes.shard import chunked, selected_episodes, shard_range
+
+    universe = selected_episodes(ds, split_csv(a.splits))
+    if not universe:
+        raise SpomError(f"{a.data}: no episodes in splits {a.splits or ', '.join(ds.splits) or '(none)'}")
+    chunks = chunked(universe, a.batch)
+    return universe, chunks, shard_range(len(chunks), *shard)
+
+
+def shard_note(spec, mine: range, n_chunks: int) -> str:
+    if spec is None:
+        return ""
+    held = f"chunks {mine.start}-{mine.stop - 1}" if mine else "no chunk"
+    return f" (shard {spec}: {held} of {n_chunks})"
 
 
 def ray_options(a):
@@ -66,41 +85,41 @@ def run(a) -> None:
     from spom.device import resolve_device
     from spom.experiment import resolve_representation
     from spom.features.cache import FeatureCache
-    from spom.passes.shard import selected_episodes
     from spom.representation.pool import BackbonePool
 
-    settings = pass_settings(a)
+    shard = check_pass_args(a)
     if a.report:
         report = output_file("--report", a.report)
         refuse_overwriting_inputs({"--report": [report]}, [a.data])
     preset = chosen_preset(a)
-    device = resolve_device(a.device)
+    device = resolve_device(a.device) if a.ray is None else a.device  # Ray: the actors' devices
     ds = read_data(a)
     preset = resolve_representation(preset, ds)  # as train: NR only with narratives to embed
-    episodes = selected_episodes(ds, settings["splits"], settings["shard"])
-    if not episodes:
-        raise SpomError(f"{a.data}: no episodes to compute (splits {a.splits or 'all'}, shard {a.shard or 'all'})")
+    universe, chunks, mine = selection(a, ds, shard)
+    mine_chunks = [chunks[k] for k in mine]
     cache = FeatureCache(cache_dir(a))
     started = time.perf_counter()
     if a.ray is None:
         from spom.passes.features import features_pass
 
         pool = BackbonePool(preset.representation, preset.train.unfreeze, device=device, precision=a.precision)
-        counts = features_pass(pool, episodes, cache, a.batch, a.frames)
+        counts = features_pass(pool, mine_chunks, cache, universe, a.frames)
     else:
         from spom.passes.ray_pipeline import features_pass_ray
 
-        counts = features_pass_ray(preset.representation, preset.train.unfreeze, episodes, cache.root, a.batch,
-                                   a.frames, a.device, a.precision, ray_options(a))
+        counts = features_pass_ray(preset.representation, preset.train.unfreeze, mine_chunks, universe, cache.root,
+                                   a.frames, device, a.precision, ray_options(a))
     seconds = time.perf_counter() - started
     for name, c in counts.items():
         print(f"{name}: {c.line()}")
-    print(f"features of {len(episodes)} episodes in {cache.root} ({seconds:.1f} s)")
+    n = sum(len(c) for c in mine_chunks)
+    where = shard_note(a.shard, mine, len(chunks))
+    print(f"features of {n} episodes{where} in {cache.root} ({seconds:.1f} s)")
     if a.report:
         from spom.atomic import atomic_write_json
 
         atomic_write_json(report, {"preset": preset.name, "data": str(a.data), "cache": str(cache.root),
-                                   "splits": settings["splits"] or list(ds.splits), "shard": a.shard,
-                                   "ray": a.ray, "episodes": len(episodes), "seconds": round(seconds, 2),
-                                   "backbones": {n: vars(c) for n, c in counts.items()}})
+                                   "splits": split_csv(a.splits) or list(ds.splits), "shard": a.shard,
+                                   "batch": a.batch, "ray": a.ray, "episodes": n, "seconds": round(seconds, 2),
+                                   "backbones": {name: vars(c) for name, c in counts.items()}})
         print(f"wrote {report}")

@@ -7,8 +7,7 @@ import time
 
 from spom.cli.common import (cache_dir, checkpoint_inputs, dataset_args, operating_point_arg, output_file, read_data,
                              refuse_overwriting_inputs, runtime_args)
-from spom.cli.features import pass_args, pass_settings, ray_options
-from spom.errors import SpomError
+from spom.cli.features import check_pass_args, pass_args, ray_options, selection, shard_note
 
 
 def register(sub) -> None:
@@ -27,10 +26,9 @@ def register(sub) -> None:
 def run(a) -> None:
     from spom.features.cache import FeatureCache
     from spom.passes.label import out_format, parts_dir
-    from spom.passes.shard import selected_episodes
     from spom.predict import Predictor
 
-    settings = pass_settings(a)
+    shard = check_pass_args(a)
     out = output_file("--out", a.out)
     out_format(out)  # a wrong suffix, or Parquet without pyarrow, before any work
     refuse_overwriting_inputs({"--out": [out, parts_dir(out)]}, [a.data, *checkpoint_inputs(a.checkpoint)])
@@ -38,22 +36,22 @@ def run(a) -> None:
     # identity and the backbones' ids, on its CPU
     pred = Predictor.load(a.checkpoint, "cpu" if a.ray is not None else a.device, a.precision, a.operating_point)
     ds = read_data(a)
-    episodes = selected_episodes(ds, settings["splits"], settings["shard"])
-    if not episodes:
-        raise SpomError(f"{a.data}: no episodes to label (splits {a.splits or 'all'}, shard {a.shard or 'all'})")
+    universe, chunks, mine = selection(a, ds, shard)
     cache = FeatureCache(cache_dir(a))
     started = time.perf_counter()
     if a.ray is None:
         from spom.passes.label import label_pass
 
-        done = label_pass(pred, episodes, out, cache, a.batch)
+        done = label_pass(pred, chunks, mine, universe, out, cache, a.batch)
     else:
         from spom.passes.ray_pipeline import label_pass_ray
 
-        done = label_pass_ray(pred, a.checkpoint, episodes, out, cache.root, a.batch, a.device, ray_options(a))
+        done = label_pass_ray(pred, a.checkpoint, chunks, mine, universe, out, cache.root, a.batch, a.device,
+                              ray_options(a))
     seconds = time.perf_counter() - started
     for name, c in done["features"].items():
         print(f"features {name}: {c.line()}")
-    print(f"labelled {done['episodes']} episodes in {seconds:.1f} s ({done['computed']} chunks computed, "
+    where = shard_note(a.shard, mine, len(chunks))
+    print(f"labelled {done['episodes']} episodes{where} in {seconds:.1f} s ({done['computed']} chunks computed, "
           f"{done['kept']} kept from an earlier run); operating point {pred.operating_point.name} "
           f"(threshold {pred.threshold:.4f}); wrote {out}")

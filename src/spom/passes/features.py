@@ -77,8 +77,9 @@ class Plan:
                    names(rep.nr), rep.narrator if rep.nr else None)
 
     def texts(self, episodes) -> dict[str, list[str]]:
-        """Text backbone → the distinct texts it embeds: instructions, and the dataset's
-        narratives where NR has no narrator (a narrator's come from narrate_chunk)."""
+        """Text backbone → the distinct texts it embeds, in order of first appearance:
+        instructions, and the dataset's narratives where NR has no narrator (a narrator's
+        narratives are embedded by narrate_chunk)."""
         instructions = list(dict.fromkeys(e.instruction for e in episodes))
         narratives = [] if self.narrator or not self.nr else list(dict.fromkeys(
             t for e in episodes for t in (e.extra.get("narrative_before"), e.extra.get("narrative_after"))
@@ -89,12 +90,23 @@ class Plan:
             out[name] = list(dict.fromkeys(texts))
         return out
 
+    def text_units(self, chunks, universe) -> dict[str, list[list[str]]]:
+        """Text backbone → its units: TEXT_CHUNK consecutive texts of all the selected episodes
+        (`universe`, whatever the shard), those holding a text of `chunks`' episodes. Units of the
+        whole selection make a text's batch the same in every shard and in a rerun."""
+        mine = self.texts([e for c in chunks for e in c])
+        out = {}
+        for name, texts in self.texts(universe).items():
+            wanted = set(mine[name])
+            out[name] = [u for u in chunked(texts, TEXT_CHUNK) if wanted.intersection(u)]
+        return out
 
-def image_units(episodes, batch: int, frames: bool = False) -> list[list[str]]:
-    """Per chunk of `batch` episodes, its image paths: befores, afters, then frames if asked."""
+
+def image_units(chunks, frames: bool = False) -> list[list[str]]:
+    """Per chunk of episodes, its image paths: befores, afters, then frames if asked."""
     return [[str(e.before) for e in c] + [str(e.after) for e in c] + ([str(f) for e in c for f in e.frames]
                                                                        if frames else [])
-            for c in chunked(episodes, batch)]
+            for c in chunks]
 
 
 def _groups(missing: list[bool], size: int) -> list[range]:
@@ -187,33 +199,34 @@ def _prefetched(units: list, load):
             yield unit, ready
 
 
-def features_pass(pool, episodes, cache: FeatureCache, batch: int = 64, frames: bool = False,
+def features_pass(pool, chunks: list[list], cache: FeatureCache, universe=None, frames: bool = False,
                   progress: bool = True) -> dict[str, Counts]:
-    """Every feature of pool's representation for episodes into cache, in one process: backbone
-    name (and "narrator") → Counts. Reading and decoding the next chunk overlaps the backbone."""
+    """Every feature of pool's representation for the episodes of `chunks` into cache, in one
+    process: backbone name (and "narrator") → Counts. universe: all the selected episodes, of
+    which chunks may be a shard (default: the chunks' episodes). Reading and decoding the next
+    chunk's images overlaps the backbone."""
     plan, counts = Plan.of(pool), {}
-    if not episodes:
+    if not chunks:
         return counts
-    units = image_units(episodes, batch, frames)
+    off = None if progress else True
+    units = image_units(chunks, frames)
     for name in plan.images:
         backbone = pool.get(name)
         bid, shapes = cache_id(backbone, pool.precision), stored_shapes(backbone)
         c = counts.setdefault(name, Counts())
-        bar = tqdm(total=len(units), desc=f"features {name}", unit="chunk", disable=None if progress else True)
-        for _, (batches, found) in _prefetched(units, lambda u: read_images(cache, bid, shapes, u)):
+        for _, (batches, found) in tqdm(_prefetched(units, lambda u: read_images(cache, bid, shapes, u)),
+                                        total=len(units), desc=f"features {name}", unit="chunk", disable=off):
             c.add(found).computed += encode_images(backbone, batches, cache, pool.precision)
-            bar.update(1)
-        bar.close()
     if plan.narrator:
         nr = {name: pool.get(name) for name in plan.nr}
-        for chunk in tqdm(chunked(episodes, batch), desc="narratives", unit="chunk", disable=None if progress else True):
+        for chunk in tqdm(chunks, desc="narratives", unit="chunk", disable=off):
             done = narrate_chunk(pool.narrator(), nr, [e.before for e in chunk], [e.after for e in chunk],
                                  [e.instruction for e in chunk], cache, pool.precision)
             for name, c in done.items():
                 counts.setdefault(name, Counts()).add(c)
-    for name, texts in plan.texts(episodes).items():
+    universe = universe if universe is not None else [e for c in chunks for e in c]
+    for name, text_units in plan.text_units(chunks, universe).items():
         c = counts.setdefault(name, Counts())
-        for part in tqdm(chunked(texts, TEXT_CHUNK), desc=f"text {name}", unit="chunk",
-                         disable=None if progress else True):
-            c.add(encode_texts(pool.get(name), part, cache, pool.precision))
+        for unit in tqdm(text_units, desc=f"text {name}", unit="chunk", disable=off):
+            c.add(encode_texts(pool.get(name), unit, cache, pool.precision))
     return counts

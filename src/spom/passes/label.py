@@ -52,13 +52,15 @@ def parts_dir(out) -> Path:
     return out.with_name(out.name + ".parts")
 
 
-def job_identity(pred, episodes, batch: int) -> dict:
-    """What the rows depend on, so that a rerun never mixes in parts of another job."""
+def job_identity(pred, chunks: list, mine, batch: int) -> dict:
+    """What the rows depend on, so that a rerun never mixes in parts of another job. chunks:
+    every chunk of the selection; mine: the indices of this shard's."""
     config = hashlib.sha256(json.dumps(pred.config, sort_keys=True).encode()).hexdigest()
-    ids = hashlib.sha256("\n".join(f"{e.split}/{e.id}" for e in episodes).encode()).hexdigest()
+    ids = hashlib.sha256("\n".join(f"{k} {e.split}/{e.id}" for k in mine for e in chunks[k]).encode()).hexdigest()
     return {"spom_label_parts": 1, "checkpoint_config_sha256": config,
-            "operating_point": pred.operating_point.to_dict(), "precision": pred.precision,
-            "batch": batch, "episodes": len(episodes), "episode_ids_sha256": ids}
+            "operating_point": pred.operating_point.to_dict(), "precision": pred.precision, "batch": batch,
+            "chunks": [mine[0], mine[-1] + 1] if mine else [], "episodes": sum(len(chunks[k]) for k in mine),
+            "episode_ids_sha256": ids}
 
 
 class Parts:
@@ -115,30 +117,31 @@ def label_rows(pred, episodes, cache) -> list[dict]:
             for e, p, d in zip(episodes, probs, point.decide_many(probs))]
 
 
-def pending_chunks(parts: Parts, chunks: list) -> list[int]:
-    return [k for k, chunk in enumerate(chunks) if not parts.done(k, chunk)]
+def pending_chunks(parts: Parts, chunks: list, mine) -> list[int]:
+    return [k for k in mine if not parts.done(k, chunks[k])]
 
 
-def label_pass(pred, episodes, out, cache, batch: int = 64, progress: bool = True) -> dict:
-    """Rows for every episode into `out` (format from its suffix) in one process; returns
-    {"episodes", "chunks", "computed", "kept", "features"} (chunks computed now and kept from
-    an earlier run; the feature counts of the chunks computed)."""
+def label_pass(pred, chunks: list, mine, universe, out, cache, batch: int, progress: bool = True) -> dict:
+    """Rows for the episodes of chunks[k], k in mine (a shard's chunks of the selection), into
+    `out` (format from its suffix), in one process. universe: every selected episode (the
+    features pass's text units). Returns {"episodes", "chunks", "computed", "kept", "features"}
+    (chunks computed now and kept from an earlier run; the feature counts of those computed)."""
     fmt = out_format(out)
-    parts = Parts(out, job_identity(pred, episodes, batch))
+    parts = Parts(out, job_identity(pred, chunks, mine, batch))
     parts.open()
-    chunks = chunked(episodes, batch)
-    todo = pending_chunks(parts, chunks)
-    counts = features_pass(pred.pool, [e for k in todo for e in chunks[k]], cache, batch, progress=progress)
+    todo = pending_chunks(parts, chunks, mine)
+    counts = features_pass(pred.pool, [chunks[k] for k in todo], cache, universe, progress=progress)
     for k in tqdm(todo, desc="label", unit="chunk", disable=None if progress else True):
         parts.write(k, label_rows(pred, chunks[k], cache))
-    combine(parts, len(chunks), out, fmt)
-    return {"episodes": len(episodes), "chunks": len(chunks), "computed": len(todo),
-            "kept": len(chunks) - len(todo), "features": counts}
+    combine(parts, mine, out, fmt)
+    return {"episodes": sum(len(chunks[k]) for k in mine), "chunks": len(mine), "computed": len(todo),
+            "kept": len(mine) - len(todo), "features": counts}
 
 
-def combine(parts: Parts, n_chunks: int, out, fmt: str) -> None:
-    """FILE from parts 0..n-1 in order, a part at a time (bounded memory), under one temp name
-    (.FILE.tmp: a kill leaves it for the next run to replace), fsynced, then renamed."""
+def combine(parts: Parts, mine, out, fmt: str) -> None:
+    """FILE from the parts of chunks `mine`, in order, a part at a time (bounded memory), under
+    one temp name (.FILE.tmp: a kill leaves it for the next run to replace), fsynced, renamed.
+    No chunk (a shard past the last chunk): an empty file, so that shards still concatenate."""
     out = Path(out)
     tmp = out.with_name(f".{out.name}.tmp")
     with writing(out):
@@ -146,12 +149,12 @@ def combine(parts: Parts, n_chunks: int, out, fmt: str) -> None:
         try:
             if fmt == "jsonl":
                 with open(tmp, "wb") as f:
-                    for k in range(n_chunks):
+                    for k in mine:
                         f.write(parts.path(k).read_bytes())
                     f.flush()
                     os.fsync(f.fileno())
             else:
-                _write_parquet(tmp, (parts.path(k) for k in range(n_chunks)))
+                _write_parquet(tmp, (parts.path(k) for k in mine))
             os.replace(tmp, out)
         except BaseException:
             tmp.unlink(missing_ok=True)

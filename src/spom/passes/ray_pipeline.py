@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from spom.errors import SpomError
-from spom.passes.features import (TEXT_CHUNK, Counts, Plan, encode_images, encode_texts, image_units, narrate_chunk,
+from spom.passes.features import (Counts, Plan, encode_images, encode_texts, image_units, narrate_chunk,
                                   read_images)
 from spom.passes.shard import chunked
 
@@ -106,7 +106,7 @@ def _dataset(ray, rows: list[dict]):
     return ray.data.from_items(rows, override_num_blocks=len(rows))
 
 
-def feature_units(pool, episodes, batch: int, frames: bool) -> list[dict]:
+def feature_units(pool, chunks, universe, frames: bool) -> list[dict]:
     """The features pass's units (features.py), as JSON rows: each image backbone's chunks of
     image paths, the narrator's chunks of episodes, each text backbone's chunks of texts."""
     from spom.features.extract import cache_id
@@ -114,13 +114,13 @@ def feature_units(pool, episodes, batch: int, frames: bool) -> list[dict]:
     plan, rows = Plan.of(pool), []
     for name in plan.images:
         bid = cache_id(pool.get(name), pool.precision)
-        rows += [{"kind": "image", "name": name, "bid": bid, "paths": u} for u in image_units(episodes, batch, frames)]
+        rows += [{"kind": "image", "name": name, "bid": bid, "paths": u} for u in image_units(chunks, frames)]
     if plan.narrator:
         rows += [{"kind": "narrate", "narrator": plan.narrator, "nr": plan.nr, "before": [str(e.before) for e in c],
                   "after": [str(e.after) for e in c], "instruction": [e.instruction for e in c]}
-                 for c in chunked(episodes, batch)]
-    for name, texts in plan.texts(episodes).items():
-        rows += [{"kind": "text", "name": name, "texts": part} for part in chunked(texts, TEXT_CHUNK)]
+                 for c in chunks]
+    for name, units in plan.text_units(chunks, universe).items():
+        rows += [{"kind": "text", "name": name, "texts": unit} for unit in units]
     return [{"unit": json.dumps(r, ensure_ascii=False)} for r in rows]
 
 
@@ -195,14 +195,15 @@ class FeatureWorker:
         return {"counts": json.dumps({name: asdict(c) for name, c in done.items()})}
 
 
-def features_stage(ray, pool, episodes, cache_root, batch: int, frames: bool, place: Placement,
+def features_stage(ray, pool, chunks, universe, cache_root, frames: bool, place: Placement,
                    named_by: str | None = None) -> dict[str, Counts]:
-    """Every unit of the features pass in one pipeline (the actors start once), into the cache.
-    pool (in the driver) gives each image backbone's cache id and output shapes."""
+    """Every unit of the features pass (features_pass's arguments) in one pipeline (the actors
+    start once), into the cache. pool (in the driver) gives each image backbone's cache id and
+    output shapes."""
     from spom.features.extract import cache_id, stored_shapes
 
     counts: dict[str, Counts] = {}
-    rows = feature_units(pool, episodes, batch, frames) if episodes else []
+    rows = feature_units(pool, chunks, universe, frames) if chunks else []
     if not rows:
         return counts
     shapes = {cache_id(pool.get(n), pool.precision): stored_shapes(pool.get(n)) for n in Plan.of(pool).images}
@@ -216,14 +217,14 @@ def features_stage(ray, pool, episodes, cache_root, batch: int, frames: bool, pl
     return counts
 
 
-def features_pass_ray(rep, fine_tuned, episodes, cache_root, batch: int, frames: bool, device: str,
+def features_pass_ray(rep, fine_tuned, chunks, universe, cache_root, frames: bool, device: str,
                       precision: str, options: RayOptions) -> dict[str, Counts]:
     """`spom features --ray`: the driver makes each backbone once (on its CPU) for its id."""
     from spom.representation.pool import BackbonePool
 
     pool = BackbonePool(rep, fine_tuned, device="cpu", precision=precision)
     with ray_session(options) as ray:
-        return features_stage(ray, pool, episodes, cache_root, batch, frames, placement(ray, device, options))
+        return features_stage(ray, pool, chunks, universe, cache_root, frames, placement(ray, device, options))
 
 
 # --- label ---
@@ -263,34 +264,33 @@ class Labeller:
         return {"rows": len(episodes)}
 
 
-def label_pass_ray(pred, checkpoint, episodes, out, cache_root, batch: int, device: str,
+def label_pass_ray(pred, checkpoint, chunks, mine, universe, out, cache_root, batch: int, device: str,
                    options: RayOptions) -> dict:
-    """`spom label --ray`: what label.label_pass does, on Ray. pred: the driver's Predictor (the
-    job's identity, the backbones' ids); the actors load the checkpoint themselves."""
+    """`spom label --ray`: label.label_pass on Ray. pred: the driver's Predictor (the job's
+    identity, the backbones' ids); the actors load the checkpoint themselves."""
     from spom.passes.label import Parts, combine, job_identity, out_format, pending_chunks
 
     fmt = out_format(out)
-    job = job_identity(pred, episodes, batch)
+    job = job_identity(pred, chunks, mine, batch)
     parts = Parts(out, job)
     parts.open()
-    chunks = chunked(episodes, batch)
-    todo = pending_chunks(parts, chunks)
+    todo = pending_chunks(parts, chunks, mine)
     counts = {}
     if todo:
         with ray_session(options) as ray:
             place = placement(ray, device, options)
-            counts = features_stage(ray, pred.pool, [e for k in todo for e in chunks[k]], cache_root, batch,
-                                    False, place, named_by=pred.model.checkpoint)
+            counts = features_stage(ray, pred.pool, [chunks[k] for k in todo], universe, cache_root, False, place,
+                                    named_by=pred.model.checkpoint)
             ds = _dataset(ray, [{"chunk": k, "episodes": [episode_json(e) for e in chunks[k]]} for k in todo])
             ds = ds.map(Labeller, fn_constructor_kwargs={
                 "checkpoint": str(checkpoint), "device": place.device, "precision": pred.precision,
                 "operating_point": pred.operating_point.name, "out": str(out), "job": job,
                 "cache_root": str(cache_root), "threads": place.threads}, **_actors(ray, place, len(todo)))
-            for _ in ds.iter_rows():  # runs the pipeline
+            for _ in ds.iter_rows():  # runs the pipeline, with Ray Data's progress
                 pass
         lost = [k for k in todo if not parts.done(k, chunks[k])]
         if lost:
             raise SpomError(f"{parts.dir}: the Ray pass left {len(lost)} chunks unwritten; run it again")
-    combine(parts, len(chunks), out, fmt)
-    return {"episodes": len(episodes), "chunks": len(chunks), "computed": len(todo),
-            "kept": len(chunks) - len(todo), "features": counts}
+    combine(parts, mine, out, fmt)
+    return {"episodes": sum(len(chunks[k]) for k in mine), "chunks": len(mine), "computed": len(todo),
+            "kept": len(mine) - len(todo), "features": counts}

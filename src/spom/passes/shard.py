@@ -1,11 +1,13 @@
-"""Which episodes a pass works on: the selected splits, one shard of them, in chunks.
+"""Which episodes a pass works on: the selected splits, cut into chunks, one shard of the chunks.
 
-A shard is a contiguous slice by position: the episodes of the selected splits in the dataset's
-order (splits train, valid, test; episodes sorted by number within a split, as read_dataset lists
-them), shard I of N holding positions [⌊I·n/N⌋, ⌊(I+1)·n/N⌋). So the N shards cover every episode
-exactly once whatever n is, differ in size by at most one, and label files of shards 0..N-1
-concatenated in order are the single pass's file byte for byte. Every shard of a job must read
-the same dataset with the same --splits (the position depends on the whole list).
+The selected episodes are taken in the dataset's order (splits as given, default train, valid,
+test; episodes sorted by number within a split, as read_dataset lists them) and cut into chunks
+of --batch episodes. Shard I of N is a contiguous run of whole chunks: chunks [⌊I·C/N⌋,
+⌊(I+1)·C/N⌋) of the C chunks. So the N shards cover every episode exactly once, differ by at
+most one chunk, and compute exactly the chunks (hence the batches, hence the bytes) of the
+single pass: label files of shards 0..N-1 concatenated in order are its file byte for byte.
+Every shard of a job must read the same dataset with the same --splits and --batch (a position
+depends on the whole list); a shard may hold nothing when N exceeds C.
 """
 
 from __future__ import annotations
@@ -28,17 +30,14 @@ def parse_shard(spec: str | None) -> tuple[int, int]:
     return i, n
 
 
-def shard_slice(items: list, index: int, count: int) -> list:
-    """The index-th of count contiguous, near-equal slices of items."""
-    n = len(items)
-    return items[index * n // count:(index + 1) * n // count]
+def shard_range(n_chunks: int, index: int, count: int) -> range:
+    """The chunk indices of shard index of count: contiguous, near-equal, covering 0..n-1 once."""
+    return range(index * n_chunks // count, (index + 1) * n_chunks // count)
 
 
-def selected_episodes(ds, splits: list[str] | None, shard: tuple[int, int] = (0, 1)) -> list:
-    """The episodes of `splits` (default: all the dataset has), in dataset order, then the shard."""
-    names = splits or list(ds.splits)
-    episodes = [e for s in dict.fromkeys(names) for e in ds.split(s)]  # an unknown split: one line
-    return shard_slice(episodes, *shard)
+def selected_episodes(ds, splits: list[str] | None) -> list:
+    """The episodes of `splits` (default: all the dataset has), in dataset order."""
+    return [e for s in dict.fromkeys(splits or list(ds.splits)) for e in ds.split(s)]  # an unknown split: one line
 
 
 def chunked(items: list, size: int) -> list[list]:
