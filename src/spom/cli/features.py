@@ -53,6 +53,10 @@ def check_pass_args(a) -> tuple[int, int]:
             at_least(flag, value, 1)
             if a.ray is None:
                 raise SpomError(f"{flag}: only with --ray")
+    if a.ray is not None:
+        from spom.passes.ray_pipeline import import_ray
+
+        import_ray()  # not installed: one line now, not after loading the models
     return parse_shard(a.shard)
 
 

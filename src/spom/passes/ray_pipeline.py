@@ -44,7 +44,7 @@ class RayOptions:
     threads: int | None = None  # torch threads an actor (default 1)
 
 
-def _import_ray():
+def import_ray():
     try:
         import ray
         import ray.data  # noqa: F401
@@ -57,7 +57,7 @@ def _import_ray():
 def ray_session(options: RayOptions):
     """Ray, started (local) or joined (ADDRESS) for the pass and shut down after it; a session
     the caller has open already (a notebook, the tests) is used and left running."""
-    ray = _import_ray()
+    ray = import_ray()
     if ray.is_initialized():
         yield ray
         return
