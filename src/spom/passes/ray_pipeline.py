@@ -23,6 +23,7 @@ every node sees, and spom installed on every node.
 
 from __future__ import annotations
 
+import functools
 import json
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -124,6 +125,27 @@ def feature_units(pool, chunks, universe, frames: bool) -> list[dict]:
     return [{"unit": json.dumps(r, ensure_ascii=False)} for r in rows]
 
 
+def _user_errors(fn):
+    """A SpomError (an unreadable image, a checkpoint a node cannot load) becomes the row's
+    `error`, which the driver raises as the one line it is: Ray would wrap it in its traceback."""
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        try:
+            return {**fn(*args, **kwargs), "error": ""}
+        except SpomError as e:
+            return {"error": str(e)}
+    return call
+
+
+def _rows(ds):
+    """Runs the pipeline (with Ray Data's progress), yielding its rows; a row's error, raised."""
+    for row in ds.iter_rows():
+        if row.get("error"):
+            raise SpomError(row["error"])
+        yield row
+
+
+@_user_errors
 def read_unit(row: dict, cache_root: str, shapes: dict) -> dict:
     """CPU task: an image unit's batches to compute, decoded, flattened into Arrow columns (raw
     pixel bytes, their shapes, missing flags, batch sizes); other units pass through."""
@@ -181,6 +203,12 @@ class FeatureWorker:
         return self._narrator
 
     def __call__(self, row: dict) -> dict:
+        if row.get("error"):  # read_unit's
+            return {"error": row["error"]}
+        return self._encode(row)
+
+    @_user_errors
+    def _encode(self, row: dict) -> dict:
         unit = json.loads(row["unit"])
         if unit["kind"] == "image":
             c, batches = Counts(**json.loads(row["found"])), _batches(row)
@@ -211,7 +239,7 @@ def features_stage(ray, pool, chunks, universe, cache_root, frames: bool, place:
     ds = ds.map(FeatureWorker, fn_constructor_kwargs={
         "device": place.device, "precision": pool.precision, "cache_root": str(cache_root), "named_by": named_by,
         "threads": place.threads}, **_actors(ray, place, len(rows)))
-    for row in ds.iter_rows():  # runs the pipeline, with Ray Data's progress
+    for row in _rows(ds):
         for name, c in json.loads(row["counts"]).items():
             counts.setdefault(name, Counts()).add(c)
     return counts
@@ -242,23 +270,27 @@ def episode_from_json(text: str):
 
 
 class Labeller:
-    """The model in an actor: a chunk's rows into its part file."""
+    """The model in an actor (loaded on first use): a chunk's rows into its part file."""
 
     def __init__(self, checkpoint: str, device: str, precision: str, operating_point: str, out: str, job: dict,
                  cache_root: str, threads: int):
         from spom.features.cache import FeatureCache
         from spom.passes.label import Parts
-        from spom.predict import Predictor
         from spom.threads import set_threads
 
         set_threads(threads)
-        self.pred = Predictor.load(checkpoint, device, precision, operating_point)
+        self.load = (checkpoint, device, precision, operating_point)
+        self.pred = None
         self.parts = Parts(out, job)
         self.cache = FeatureCache(cache_root)
 
+    @_user_errors
     def __call__(self, row: dict) -> dict:
         from spom.passes.label import label_rows
+        from spom.predict import Predictor
 
+        if self.pred is None:
+            self.pred = Predictor.load(*self.load)
         episodes = [episode_from_json(t) for t in row["episodes"]]
         self.parts.write(int(row["chunk"]), label_rows(self.pred, episodes, self.cache))
         return {"rows": len(episodes)}
@@ -286,7 +318,7 @@ def label_pass_ray(pred, checkpoint, chunks, mine, universe, out, cache_root, ba
                 "checkpoint": str(checkpoint), "device": place.device, "precision": pred.precision,
                 "operating_point": pred.operating_point.name, "out": str(out), "job": job,
                 "cache_root": str(cache_root), "threads": place.threads}, **_actors(ray, place, len(todo)))
-            for _ in ds.iter_rows():  # runs the pipeline, with Ray Data's progress
+            for _ in _rows(ds):
                 pass
         lost = [k for k in todo if not parts.done(k, chunks[k])]
         if lost:
