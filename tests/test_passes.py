@@ -283,3 +283,10 @@ def test_label_killed_anywhere_then_rerun_is_the_uninterrupted_file(trained_run,
     assert f"({45 - len(done)} chunks computed, {len(done)} kept from an earlier run)" in text
     assert all(p.stat().st_mtime_ns == t for p, t in done.items())  # kept parts not rewritten
     assert "corrupt" not in text and entries(cache) == entries(tmp_path / "ref-cache")
+
+
+@pytest.mark.parametrize("command", ["features", "label"])
+def test_every_option_has_help_and_shows_its_default(command):
+    from test_faults_data import test_every_option_has_help_and_shows_its_default as check
+
+    check((command,))

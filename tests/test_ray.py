@@ -75,3 +75,21 @@ def test_ray_features_driver_killed_then_rerun(cluster, tmp_path, capsys):
     assert "corrupt" not in out
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items())
     assert entries(cache) == entries(tmp_path / "ref")  # complete, the single pass's bytes
+
+
+def test_an_image_gone_mid_pass_is_one_line(cluster, synthetic_dataset, tmp_path):
+    """A user error inside a Ray task (the file vanished after the dataset was read) is the one
+    SpomError line it is in one process, not Ray's traceback."""
+    import dataclasses
+
+    from spom.data.layout import read_dataset
+    from spom.errors import SpomError
+    from spom.passes.ray_pipeline import RayOptions, features_pass_ray
+    from spom.passes.shard import chunked
+    from spom.presets import get_preset
+
+    episodes = read_dataset(synthetic_dataset).split("test")
+    episodes[0] = dataclasses.replace(episodes[0], after=tmp_path / "gone.jpg")
+    with pytest.raises(SpomError, match=r"^\S*gone\.jpg: image file not found$"):
+        features_pass_ray(get_preset("offline").representation, [], chunked(episodes, 4), episodes, tmp_path / "c",
+                          False, "cpu", "fp32", RayOptions(address=""))
