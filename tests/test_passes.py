@@ -63,12 +63,14 @@ def test_features_fill_the_cache_so_train_computes_nothing(synthetic_dataset, tm
     images = report["backbones"]["efficientnet-lite0"]
     # a failure's after image is its before image: one entry for both (content-hashed)
     assert images["computed"] > 0 and images["cached"] == 0 and report["backbones"]["minilm-l6"]["computed"] == 4
-    assert counts_line(out, "efficientnet-lite0") == f"efficientnet-lite0: {images['computed']} computed, 0 already cached"
+    computed = images["computed"]
+    assert counts_line(out, "efficientnet-lite0") == f"efficientnet-lite0: {computed} computed, 0 already cached"
     written = entries(cache)
 
-    code, out, err = run(capsys, "features", "--data", synthetic_dataset, "--cache", cache, "--frames", "--device", "cpu")
+    code, out, err = run(capsys, "features", "--data", synthetic_dataset, "--cache", cache, "--frames",
+                         "--device", "cpu")
     assert code == 0, err
-    assert counts_line(out, "efficientnet-lite0") == f"efficientnet-lite0: 0 computed, {images['computed']} already cached"
+    assert counts_line(out, "efficientnet-lite0") == f"efficientnet-lite0: 0 computed, {computed} already cached"
 
     code, out, err = run(capsys, "train", "--data", synthetic_dataset, "--cache", cache, "--out", tmp_path / "run",
                          "--epochs", "1", *SMALL, "--device", "cpu")
@@ -87,7 +89,8 @@ def test_features_fill_the_cache_so_train_computes_nothing(synthetic_dataset, tm
     for e, want in zip(eps, fresh):
         got = stored.get(cache_id(bb), image_key(e.after))
         for name in want:
-            np.testing.assert_allclose(got[name].astype(np.float32), want[name].astype(np.float32), rtol=4e-3, atol=4e-3)
+            np.testing.assert_allclose(got[name].astype(np.float32), want[name].astype(np.float32),
+                                       rtol=4e-3, atol=4e-3)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -221,7 +224,8 @@ def test_a_narrator_narrates_every_image_ahead_of_train(synthetic_dataset, tmp_p
             return "in the image, the top is white." if top > 200 else "in the image, the top is dark."
 
     data = write_synthetic(tmp_path / "data", counts=(("train", 9), ("valid", 3), ("test", 3)))
-    narrated = ["--data", data, "--cache", tmp_path / "c", "--set", "representation.narrator=shade:v1", "--device", "cpu"]
+    narrated = ["--data", data, "--cache", tmp_path / "c", "--set", "representation.narrator=shade:v1",
+                "--device", "cpu"]
     code, out, err = run(capsys, "features", *narrated)
     assert code == 0, err
     distinct = len({image_key(p) for e in read_dataset(data).all_episodes() for p in (e.before, e.after)})

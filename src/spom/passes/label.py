@@ -26,7 +26,6 @@ from tqdm.auto import tqdm
 from spom.atomic import atomic_write_bytes, atomic_write_json, writing
 from spom.errors import SpomError
 from spom.passes.features import features_pass
-from spom.passes.shard import chunked
 
 COLUMNS = ("episode", "split", "instruction", "p_success", "success", "decision", "threshold",
            "operating_point", "label")
@@ -43,7 +42,8 @@ def out_format(path) -> str:
             import pyarrow  # noqa: F401
             import pyarrow.parquet  # noqa: F401
         except ImportError:
-            raise SpomError(f"--out {path}: Parquet needs pyarrow: pip install 'spom[robot]' (or write .jsonl)") from None
+            raise SpomError(f"--out {path}: Parquet needs pyarrow: pip install 'spom[robot]' "
+                            "(or write .jsonl)") from None
     return fmt
 
 

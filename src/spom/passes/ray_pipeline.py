@@ -34,7 +34,6 @@ import numpy as np
 from spom.errors import SpomError
 from spom.passes.features import (Counts, Plan, encode_images, encode_texts, image_units, narrate_chunk,
                                   read_images)
-from spom.passes.shard import chunked
 
 
 @dataclass
