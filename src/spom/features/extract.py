@@ -23,7 +23,7 @@ from spom.features.cache import FeatureCache, image_key, text_key
 _STORE_DTYPE = np.float16
 
 
-def _to_store(t: torch.Tensor) -> np.ndarray:
+def to_store(t: torch.Tensor) -> np.ndarray:
     if t.dtype == torch.bool:
         return t.numpy()
     return t.float().numpy().astype(_STORE_DTYPE)  # bf16 has no numpy type
@@ -96,7 +96,7 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
         for j, (key, _) in enumerate(chunk):
             if key in found:  # computed again only for its batch's sake: the cached entry stays
                 continue
-            arrays = {name: _to_store(t[j]) for name, t in out.items()}
+            arrays = {name: to_store(t[j]) for name, t in out.items()}
             if cache is not None:
                 cache.put(bid, key, arrays)
             found[key] = arrays
