@@ -13,9 +13,6 @@ The cache lives in the feature cache folder, under `narratives/`.
 
 from __future__ import annotations
 
-import hashlib
-import json
-import shutil
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,64 +20,28 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from spom.apiclient import ApiError
-from spom.atomic import atomic_write_json
-from spom.errors import SpomError
 from spom.features.cache import image_key
+from spom.jsoncache import JsonCache
 from spom.narration.narrator import PAPER_PROMPT, NarrationError, Narrator, narrative_prompt
-from spom.runlog import log
 
 
 def narrative_cache_dir(feature_cache_root) -> Path:
     return Path(feature_cache_root) / "narratives"
 
 
-class NarrativeCache:
-    def __init__(self, root):
-        self.root = Path(root)
-        self._warned = False
+class NarrativeCache(JsonCache):
+    """{"text": ...} or {"error": ...} per (narrator id, image content hash, prompt)."""
+
+    owner = "narrator"
+    name = "narrative cache"
+    lost = "images are narrated again next time"
 
     @staticmethod
     def key(narrator_id: str, img_key: str, prompt: str) -> str:
-        h = hashlib.sha256()
-        for part in (narrator_id, img_key, prompt):
-            h.update(part.encode())
-            h.update(b"\0")
-        return h.hexdigest()
+        return JsonCache.key(narrator_id, img_key, prompt)
 
-    def _path(self, narrator_id: str, key: str) -> Path:
-        nid = hashlib.sha256(narrator_id.encode()).hexdigest()[:16]
-        return self.root / nid / key[:2] / f"{key}.json"
-
-    def get(self, narrator_id: str, key: str) -> dict | None:
-        """{"text": ...} or {"error": ...}, or None when absent (or unreadable: then removed)."""
-        path = self._path(narrator_id, key)
-        if not path.exists():
-            return None
-        try:
-            entry = json.loads(path.read_text())
-            ok = entry.get("narrator") == narrator_id and (
-                (isinstance(entry.get("text"), str) and entry["text"].strip()) or isinstance(entry.get("error"), str))
-        except (OSError, UnicodeDecodeError, ValueError, AttributeError, RecursionError):  # a folder: IsADirectoryError
-            ok = False
-        if not ok:
-            try:
-                if path.is_dir():
-                    shutil.rmtree(path)
-                else:
-                    path.unlink(missing_ok=True)
-            except OSError:  # a read-only cache: asked again all the same
-                pass
-            return None
-        return entry
-
-    def put(self, narrator_id: str, key: str, entry: dict) -> None:
-        try:
-            atomic_write_json(self._path(narrator_id, key), {"narrator": narrator_id, **entry})
-        except (OSError, SpomError) as e:  # SpomError: a full or read-only disk (spom.atomic)
-            if not self._warned:
-                log.warning(f"warning: narrative cache {self.root} cannot be written ({e}); going on without "
-                            "caching, so images are narrated again next time")
-                self._warned = True
+    def valid(self, entry: dict) -> bool:
+        return (isinstance(entry.get("text"), str) and bool(entry["text"].strip())) or isinstance(entry.get("error"), str)
 
 
 @dataclass
