@@ -138,3 +138,28 @@ def api_base(url: str, default_path: str = "/v1") -> str:
     if url.split("://", 1)[1].count("/") == 0:
         url += default_path
     return url
+
+
+def ask_all(keys: list, ask, record, concurrent: bool, workers: int) -> None:
+    """record(*ask(key)) for every key, as the answers arrive: in `workers` threads when the
+    service takes concurrent requests. Interrupted (Ctrl-C, a fatal error), the answers that
+    arrived meanwhile are recorded too before it re-raises: they are paid for."""
+    if not (concurrent and workers > 1 and len(keys) > 1):
+        for k in keys:
+            record(*ask(k))
+        return
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(ask, k) for k in keys]
+        recorded = set()
+        try:
+            for f in as_completed(futures):
+                record(*f.result())
+                recorded.add(f)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            for f in futures:
+                if f not in recorded and f.done() and not f.cancelled() and f.exception() is None:
+                    record(*f.result())
+            raise

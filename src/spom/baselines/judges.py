@@ -16,14 +16,13 @@ which.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from spom.apiclient import ApiError, RetryPolicy
+from spom.apiclient import ApiError, RetryPolicy, ask_all
 from spom.baselines.backends import create_backend
 from spom.baselines.cache import JudgementCache
 from spom.baselines.conversation import SideBySide, Turn, key_parts
@@ -234,23 +233,7 @@ def evaluate_judge(judge: Judge, episodes: list[Episode], train_episodes: list[E
     bar = tqdm(total=len(todo), desc=f"judge {judge.spec}", unit="episode",
                disable=None if progress and todo else True, leave=False)
     try:
-        if judge.backend.concurrent and workers > 1 and len(todo) > 1:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                futures = [pool.submit(ask, k) for k in todo]
-                try:
-                    for f in as_completed(futures):
-                        record(*f.result())
-                except BaseException:
-                    pool.shutdown(wait=True, cancel_futures=True)
-                    for f in futures:  # answers that arrived meanwhile are paid for: keep them
-                        if f.done() and not f.cancelled() and f.exception() is None:
-                            key, entry, error = f.result()
-                            if entry is not None and key not in entries:
-                                record(key, entry, error)
-                    raise
-        else:
-            for k in todo:
-                record(*ask(k))
+        ask_all(todo, ask, record, judge.backend.concurrent, workers)
     finally:
         bar.close()
 

@@ -63,10 +63,10 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
     """items: image paths / arrays / PIL images (image backbones) or strings (text backbones).
     Returns one {output name: array} per item, in order. Duplicate contents are encoded once.
 
-    The distinct items (in order of first appearance) fall into fixed batches of batch_size, and
-    a batch holding an item the cache lacks is computed whole: a backbone's output can depend on
-    its batch's other members in the last bits, so this way an entry's bytes never depend on
-    what an earlier (say, killed) run left in the cache."""
+    Distinct images (in order of first appearance) fall into fixed batches of batch_size, and a
+    batch holding an image the cache lacks is computed whole: an image backbone's output depends
+    on its batch's other members in the last bits (EfficientNet: ~1e-5), so this way an entry's
+    bytes never depend on what an earlier (say, killed) run left in the cache."""
     text = backbone.kind == "text"
     key_of = text_key if text else image_key
     bid = cache_id(backbone, precision)
@@ -81,7 +81,11 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
             hit = cache.get(bid, key, shapes)
             if hit is not None:
                 found[key] = hit
-    order = list(distinct.items())
+    if text:  # texts: only the misses (an embedding API is paid per text; MiniLM's outputs
+        # measured the same in any batch, padding masked)
+        order = [(k, it) for k, it in distinct.items() if k not in found]
+    else:
+        order = list(distinct.items())
     chunks = [c for c in (order[i:i + batch_size] for i in range(0, len(order), batch_size))
               if any(key not in found for key, _ in c)]
 

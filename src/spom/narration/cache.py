@@ -13,13 +13,12 @@ The cache lives in the feature cache folder, under `narratives/`.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from spom.apiclient import ApiError
+from spom.apiclient import ApiError, ask_all
 from spom.features.cache import image_key
 from spom.jsoncache import JsonCache
 from spom.narration.narrator import PAPER_PROMPT, NarrationError, Narrator, narrative_prompt
@@ -104,23 +103,7 @@ def narrate_images(narrator: Narrator, images: list, instructions: list[str], ca
     bar = tqdm(total=len(todo), desc=f"narrate {narrator.id}", unit="image",
                disable=None if progress and todo else True, leave=False)
     try:
-        if narrator.concurrent and workers > 1 and len(todo) > 1:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                futures = [pool.submit(ask, k) for k in todo]
-                try:
-                    for f in as_completed(futures):
-                        record(*f.result())
-                except BaseException:
-                    pool.shutdown(wait=True, cancel_futures=True)
-                    for f in futures:  # answers that arrived meanwhile are paid for: keep them
-                        if f.done() and not f.cancelled() and f.exception() is None:
-                            key, entry = f.result()
-                            if key not in result:
-                                record(key, entry)
-                    raise
-        else:
-            for k in todo:
-                record(*ask(k))
+        ask_all(todo, ask, record, narrator.concurrent, workers)
     finally:
         bar.close()
     for key in keys:

@@ -8,7 +8,7 @@ The work, in units that bound memory (a unit's arrays are written to the cache a
 - a configured narrator on the same images of a chunk (the narrative cache), then the NR text
   backbones on the narratives it gave;
 - each text backbone on the distinct instructions (and, for NR without a narrator, the
-  dataset's narratives) of all the episodes, 1024 texts a unit, in fixed batches of 64.
+  dataset's narratives) of all the episodes, 1024 texts a unit, the missing ones 64 at a time.
 
 The single-process pass here and the Ray pipeline (ray_pipeline.py) run the same units through
 the same functions (read_images, encode_images, encode_texts, narrate_chunk), so their batches,
@@ -159,15 +159,17 @@ def encode_images(backbone, batches: list, cache: FeatureCache, precision: str) 
 
 
 def encode_texts(backbone, texts: list[str], cache: FeatureCache, precision: str) -> Counts:
-    """Distinct texts → the missing ones' cache entries, in the fixed batches of TEXT_BATCH."""
+    """Distinct texts → the missing ones' cache entries, the missing ones batched TEXT_BATCH at a
+    time, as extract.encode_cached does (an embedding API is paid per text)."""
     bid = cache_id(backbone, precision)
     keys = [text_key(t) for t in texts]
     missing, counts = _lookup(cache, bid, stored_shapes(backbone), keys)
-    for b in _groups(missing, TEXT_BATCH):
+    todo = [i for i, m in enumerate(missing) if m]
+    for start in range(0, len(todo), TEXT_BATCH):
+        b = todo[start:start + TEXT_BATCH]
         for i, arrays in zip(b, encode_batch(backbone, [texts[i] for i in b], precision)):
-            if missing[i]:
-                cache.put(bid, keys[i], arrays)
-                counts.computed += 1
+            cache.put(bid, keys[i], arrays)
+            counts.computed += 1
     return counts
 
 
