@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 
-from spom.distributed import from_env, main_first
 from spom.atomic import atomic_write_json, copy_dir, writing
-from spom.device import describe, resolve_device
 from spom.data.layout import Dataset, fingerprint
+from spom.device import describe, resolve_device
+from spom.distributed import from_env, main_first
 from spom.errors import SpomError
 from spom.evaluate import episode_report, instruction_sensitivity, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
