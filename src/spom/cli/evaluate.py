@@ -22,6 +22,9 @@ def register(sub) -> None:
     ev.add_argument("--confirm", type=int, default=None,
                     help="with --video: consecutive frames for the alarm (default: the checkpoint's "
                          "stream_confirm, else 2)")
+    ev.add_argument("--sheet", action="store_true",
+                    help="also write REPORT_errors.html and REPORT_errors.png: the most confident wrong answers, "
+                         "before and after side by side with instruction, label and P(success)")
     operating_point_arg(ev)
     features_in_arg(ev)
     runtime_args(ev)
@@ -41,7 +44,11 @@ def run(a) -> None:
         at_least("--confirm", a.confirm, 1)
     path = output_file("--report", a.report)
     pngs = [path.with_name(f"{path.stem}_{kind}.png") for kind in ("confusion", "reliability")]  # as write_report
+    if a.sheet:
+        pngs += [path.with_name(f"{path.stem}_errors.{ext}") for ext in ("html", "png")]  # as write_error_sheet
     refuse_overwriting_inputs({"--report": [path, *pngs]}, [a.data, *checkpoint_inputs(a.checkpoint)])
+    if a.sheet and a.no_labels:
+        raise SpomError("--sheet shows the wrong answers, which needs labels: drop --no-labels")
     pred = Predictor.load(a.checkpoint, a.device, a.precision, a.operating_point)
     ds = read_data(a)
     episodes = ds.split(a.split)
@@ -69,6 +76,10 @@ def run(a) -> None:
         report["video"] = video_report(pred, episodes, a.confirm, cache, progress=True)
         if not report["video"]["n"]:
             raise SpomError(f"{a.data}: --video: no episode of split '{a.split}' has frames/")
+    if a.sheet:
+        from spom.sheet import write_error_sheet
+
+        report["error_sheet"] = write_error_sheet(episodes, probs, pred.threshold, path.with_suffix(""))
     files = save_report(report, a.report, episodes, probs)
     print(f"accuracy {report['accuracy']:.4f} (95% CI {report['accuracy_ci95'][0]:.4f}-"
           f"{report['accuracy_ci95'][1]:.4f}), auroc {report['auroc']}, ece {report['ece']:.4f}, n {report['n']}")
@@ -80,4 +91,8 @@ def run(a) -> None:
     print("operating point " + describe_realised(report["operating_point"]))
     print(describe_sensitivity(report["instruction_sensitivity"]))
     print(f"representations used: {json.dumps(pred.representations)}; device: {pred.device}")
+    if a.sheet:
+        sheet = report["error_sheet"]
+        files += [sheet["html"], sheet["png"]]
+        print(f"error sheet: the {sheet['shown']} most confident of {sheet['errors']} errors")
     print("wrote " + ", ".join(str(f) for f in files))
