@@ -28,11 +28,22 @@ def swap_accuracy(report: dict) -> float | None:
 
 def instruction_sensitivity(model, table, tasks: list, temperature: float, threshold: float,
                             precision: str = "fp32") -> dict:
-    """How much the answer depends on the instruction: each successful episode asked again with
-    the nearest instruction (in the model's language space) that is not one of its own task's,
-    so its antonym where the split has one, built on the fly (the data is not relabelled).
-    mean_drop: mean P(success | own) − P(success | swapped); flip_rate: share of those
-    successes answered failure once swapped. A model that ignores the instruction scores 0."""
+    """How much the model's answer depends on the instruction (sensitivity_of, scored by the
+    calibrated model)."""
+    def score(rows, instr):
+        return probs_from_logits(predict_logits(model, table, precision=precision, rows=rows, instr=instr),
+                                 temperature)
+
+    return sensitivity_of(score, table, tasks, threshold)
+
+
+def sensitivity_of(score, table, tasks: list, threshold: float) -> dict:
+    """Each successful episode asked again with the nearest instruction (in the language space)
+    that is not one of its own task's, so its antonym where the split has one, built on the fly
+    (the data is not relabelled). score(rows, instr) → P(success) of those rows with those
+    instruction indices (instr None: their own). mean_drop: mean P(success | own) −
+    P(success | swapped); flip_rate: share of those successes answered failure once swapped. A
+    model that ignores the instruction scores 0."""
     import torch
 
     if table.labels is None:
@@ -43,9 +54,8 @@ def instruction_sensitivity(model, table, tasks: list, temperature: float, thres
         return {"n": 0, "mean_drop": None, "flip_rate": None,
                 "reason": "no successful episode has an instruction of another task to swap in"}
     rows_t = torch.tensor(rows)
-    own = probs_from_logits(predict_logits(model, table, precision=precision, rows=rows_t), temperature)
-    swapped = probs_from_logits(predict_logits(model, table, precision=precision, rows=rows_t,
-                                               instr=torch.tensor([candidates[i][0] for i in rows])), temperature)
+    own = score(rows_t, None)
+    swapped = score(rows_t, torch.tensor([candidates[i][0] for i in rows]))
     return {"n": len(rows), "mean_drop": float(np.mean(own - swapped)),
             "flip_rate": float(np.mean(swapped < threshold)), "threshold": threshold,
             "swap": "nearest other-task instruction in language space (antonyms first)"}

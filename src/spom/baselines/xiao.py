@@ -120,20 +120,14 @@ class XiaoClassifier:
         return probs_from_logits(self.logits(table, instr), self.temperature)
 
     def instruction_sensitivity(self, table, tasks: list, threshold: float = 0.5) -> dict:
-        """As spom.evaluate.instruction_sensitivity: each successful episode asked again with the
-        nearest other task's instruction; mean drop of P(success) and the share that flips."""
-        from spom.train import swap_candidates
+        """spom.evaluate.sensitivity_of, scored by this classifier."""
+        from spom.evaluate import sensitivity_of
 
-        candidates = swap_candidates(table, tasks, k=1)
-        rows = [i for i in range(len(table)) if int(table.labels[i]) == 1 and candidates[i]]
-        if not rows:
-            return {"n": 0, "mean_drop": None, "flip_rate": None,
-                    "reason": "no successful episode has an instruction of another task to swap in"}
-        own = self.predict(table)[rows]
-        swapped_instr = table.instr_idx.clone()
-        for i in rows:
-            swapped_instr[i] = candidates[i][0]
-        swapped = self.predict(table, swapped_instr)[rows]
-        return {"n": len(rows), "mean_drop": float(np.mean(own - swapped)),
-                "flip_rate": float(np.mean(swapped < threshold)), "threshold": threshold,
-                "swap": "nearest other-task instruction in language space (antonyms first)"}
+        def score(rows, instr):
+            if instr is None:
+                return self.predict(table)[rows.numpy()]
+            swapped = table.instr_idx.clone()
+            swapped[rows] = instr
+            return self.predict(table, swapped)[rows.numpy()]
+
+        return sensitivity_of(score, table, tasks, threshold)
