@@ -103,7 +103,12 @@ def _tables(bench: Bench, preset):
 
 
 def _result(test, probs, correct, report: dict, sensitivity: dict | None, extra: dict | None = None) -> dict:
+    """correct None: P(success) at the threshold against the labels (a judge brings its own:
+    its abstentions are wrong)."""
     from spom.evaluate import swap_accuracy
+
+    if correct is None:
+        correct = (np.asarray(probs) >= THRESHOLD) == np.array([e.label for e in test])
 
     metrics = {"n": report["n"], "accuracy": float(np.mean(correct)), "auroc": report["auroc"], "ece": report["ece"],
                "swap_accuracy": swap_accuracy(report),
@@ -134,7 +139,7 @@ def run_model(bench: Bench, preset, row: Row, seed: int) -> dict:
     sens = instruction_sensitivity(model, tables["test"], [e.task for e in test], hist["temperature"], THRESHOLD,
                                    bench.precision)
     report = episode_report(test, probs, THRESHOLD)
-    return _result(test, probs, (probs >= THRESHOLD) == np.array([e.label for e in test]), report, sens,
+    return _result(test, probs, None, report, sens,
                    {"valid_accuracy": hist["best"]["valid_accuracy"], "best_epoch": hist["best"]["epoch"],
                     "temperature": hist["temperature"], "representations": preset.representation.used(
                         preset.train.unfreeze)})
@@ -148,7 +153,7 @@ def run_majority(bench: Bench, row: Row, seed: int) -> dict:
     test = bench.ds.split("test")
     probs = np.full(len(test), p)
     report = episode_report(test, probs, THRESHOLD)
-    return _result(test, probs, (probs >= THRESHOLD) == np.array([e.label for e in test]), report,
+    return _result(test, probs, None, report,
                    {"n": 0, "mean_drop": None, "flip_rate": None, "reason": "ignores its inputs"},
                    {"p_success": p, "predicts": "success" if p >= THRESHOLD else "failure"})
 
@@ -168,7 +173,7 @@ def run_xiao(bench: Bench, preset, row: Row, seed: int) -> dict:
     probs = clf.predict(tables["test"])
     sens = clf.instruction_sensitivity(tables["test"], [e.task for e in test], THRESHOLD)
     report = episode_report(test, probs, THRESHOLD)
-    return _result(test, probs, (probs >= THRESHOLD) == np.array([e.label for e in test]), report, sens,
+    return _result(test, probs, None, report, sens,
                    {**clf.history, "inputs": {"images": images, "instruction": text}})
 
 
