@@ -23,7 +23,7 @@ from spom.features.cache import FeatureCache, image_key, text_key
 _STORE_DTYPE = np.float16
 
 
-def to_store(t: torch.Tensor) -> np.ndarray:
+def _to_store(t: torch.Tensor) -> np.ndarray:
     if t.dtype == torch.bool:
         return t.numpy()
     return t.float().numpy().astype(_STORE_DTYPE)  # bf16 has no numpy type
@@ -55,6 +55,15 @@ def prefetched(chunks: list, load):
             if i + 1 < len(chunks):
                 upcoming = pool.submit(load, chunks[i + 1])
             yield chunk, batch
+
+
+def run_prepared(backbone: Backbone, batch, precision: str = "fp32") -> list[dict]:
+    """A prepared batch (backbone.prepare's) through the backbone at `precision`: per item its
+    arrays as the cache stores them."""
+    with autocast(backbone.device, precision):
+        out = {name: t.cpu() for name, t in backbone.run(batch).items()}
+    n = len(next(iter(out.values())))
+    return [{name: _to_store(t[j]) for name, t in out.items()} for j in range(n)]
 
 
 def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
@@ -95,12 +104,9 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
     bar = tqdm(total=len(distinct) - len(found), desc=desc or f"features {backbone.id.split('@')[0]}",
                unit="item", disable=None if progress and chunks else True, leave=False)
     for chunk, batch in prefetched(chunks, load):
-        with autocast(backbone.device, precision):
-            out = {name: t.cpu() for name, t in backbone.run(batch).items()}
-        for j, (key, _) in enumerate(chunk):
+        for (key, _), arrays in zip(chunk, run_prepared(backbone, batch, precision)):
             if key in found:  # computed again only for its batch's sake: the cached entry stays
                 continue
-            arrays = {name: to_store(t[j]) for name, t in out.items()}
             if cache is not None:
                 cache.put(bid, key, arrays)
             found[key] = arrays

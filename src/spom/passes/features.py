@@ -24,9 +24,8 @@ from dataclasses import asdict, dataclass
 from tqdm.auto import tqdm
 
 from spom.data.images import load_rgb
-from spom.device import autocast
 from spom.features.cache import FeatureCache, image_key, text_key
-from spom.features.extract import cache_id, prefetched, stored_shapes, to_store  # stored as extraction stores
+from spom.features.extract import cache_id, prefetched, run_prepared, stored_shapes
 from spom.passes.shard import chunked
 from spom.representation.config import split_source
 
@@ -127,12 +126,9 @@ def _lookup(cache: FeatureCache, bid: str, shapes: dict, keys: list[str]) -> tup
 
 
 def encode_batch(backbone, items: list, precision: str) -> list[dict]:
-    """One batch (RGB arrays or texts) → per item its arrays as the cache stores them: the steps
-    of features.extract.encode_cached (prepare, run under autocast, float16 on the CPU)."""
-    batch = backbone.prepare(items)
-    with autocast(backbone.device, precision):
-        out = {name: t.cpu() for name, t in backbone.run(batch).items()}
-    return [{name: to_store(t[j]) for name, t in out.items()} for j in range(len(items))]
+    """One batch (RGB arrays or texts) → per item its arrays as the cache stores them, as
+    features.extract.encode_cached computes them."""
+    return run_prepared(backbone, backbone.prepare(items), precision)
 
 
 def read_images(cache: FeatureCache, bid: str, shapes: dict, paths: list[str]) -> tuple[list, Counts]:
