@@ -6,6 +6,7 @@ and the paired statistics hold what they promise."""
 import csv
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,6 +103,11 @@ def test_table_files_agree_with_the_cell_files(bench, first):
         assert f"| {r['name']} | {100 * np.mean(accs):.2f} ± {100 * np.std(accs, ddof=1):.2f} |" in md
         for c in cells:  # the cell keeps every test episode's P(success), and its decision
             assert len(c["p_success"]) == len(c["episodes"]) == c["metrics"]["n"] == 24
+            page = (out / "cells" / Path(c["error_sheet"]["html"]).relative_to(out / "cells")).read_text()
+            wrong = [i for i, ok in zip(c["episodes"], c["correct"]) if not ok]
+            assert c["error_sheet"]["errors"] == len(wrong) and all(i in page for i in c["error_sheet"]["episodes"])
+            assert (c["kind"] == "judge") == ("<th>answer</th>" in page)
+        assert f"[{r['name']}]({r['error_sheets'][0]})" in md
     lam = rows(first)["λ-Repformer"]
     assert lam["sensitivity_mean_drop"] is not None and "instruction_swap" in lam["per_failure_mode"]
     assert "Accuracy % per failure mode" in md
@@ -202,8 +208,8 @@ def test_the_built_in_tables_load_and_sr_backbones_follows_the_preset():
 
     assert table_names() == ["baselines", "slots", "attention", "unfrozen", "sr-backbones"]
     baselines = [r.name for r in load_table("baselines").rows]
-    assert baselines[:5] == ["λ-Repformer", "instruction+after", "instruction only", "majority class",
-                             "Xiao et al. style"]
+    assert baselines[:8] == ["λ-Repformer", "instruction+after", "instruction only", "majority class",
+                             "Xiao et al. style", "UNITER-style, 4 layers", "UNITER-style base", "UNITER-style large"]
     sr = [r.name for r in expand(load_table("sr-backbones"), "offline").rows]
     assert sr == ["SR = efficientnet-lite0:pooled", "SR = efficientnet-lite0:grid", "SR = all of them"]
 
@@ -211,3 +217,19 @@ def test_the_built_in_tables_load_and_sr_backbones_follows_the_preset():
 def test_the_output_is_never_written_into_the_dataset(bench, capsys):
     code, out, err = run(capsys, "bench", "baselines", "--data", bench["data"], "--out", bench["data"] / "bench")
     assert code == 2 and "inside the input folder" in err
+
+
+def test_uniter_rows_run_where_they_fit_and_say_why_not_where_they_do_not(bench, capsys, tmp_path):
+    table = tmp_path / "uniter.toml"
+    table.write_text('[[row]]\nname = "UNITER tiny"\nvariant = "single_stream"\nset = ["decoder.enc_layers=2"]\n\n'
+                     '[[row]]\nname = "UNITER base"\nmodel = "uniter-base"\n')
+    code, out, err = run(capsys, "bench", table, "--data", bench["data"], "--seeds", 1, "--out", tmp_path / "o",
+                         "--cache", bench["root"] / "cache", "--preset", bench["preset"], "--max-cell-minutes", 1)
+    assert code == 0, err
+    r = rows(json.loads((tmp_path / "o" / "table.json").read_text()))
+    assert r["UNITER tiny"]["status"] == "ok"
+    cell = json.loads((tmp_path / "o" / r["UNITER tiny"]["cells"][0]).read_text())
+    assert cell["extra"]["decoder_weights"] == "trained from scratch" and cell["extra"]["projected_train_s"] < 60
+    slow = r["UNITER base"]
+    assert slow["status"] == "not run" and "would train about" in slow["reason"] and "--max-cell-minutes 1" in slow["reason"]
+    assert "UNITER base: not run: would train about" in out

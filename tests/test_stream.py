@@ -296,7 +296,7 @@ def test_eval_video_report(trained_run, tmp_path, capsys):
     assert code == 2 and "--video" in err and not (tmp_path / "x.json").exists()
 
 
-@pytest.mark.parametrize("change", [{"attention": "self"}, {"variant": "after_only"},
+@pytest.mark.parametrize("change", [{"attention": "self"}, {"variant": "after_only"}, {"variant": "single_stream"},
                                     {"explicit_difference": False}])
 def test_stream_equals_predict_for_other_decoders(predictor, frames, change):
     """Decoders without the cached-memory path (self-attention, other variants) and without the

@@ -27,7 +27,7 @@ from spom.train import predict_logits, probs_from_logits
 
 THRESHOLD = 0.5
 VARIANT_NAMES = {"contrastive": "λ-Repformer", "after_only": "instruction+after",
-                 "instruction_only": "instruction only"}
+                 "instruction_only": "instruction only", "single_stream": "UNITER-style single stream"}
 
 
 def resolve_representation(preset: Preset, ds: Dataset) -> Preset:
@@ -60,10 +60,11 @@ def cost_warning(names: list[str], n_train: int, n_valid: int, epochs: int, seed
             f"over {epochs} epochs × {seeds} seed(s)); far slower than frozen training")
 
 
-def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrastive",), cache_dir=None,
+def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache_dir=None,
               progress: bool = True, device="cpu", precision: str = "fp32", log_to=(),
               features_in: str = "auto", parallel_seeds: bool = False) -> dict:
-    """Train every (variant, seed) on `device` at `precision`; log_to: extra epoch sinks
+    """Train every (variant, seed) on `device` at `precision` (variants: the preset's own by
+    default; the first is the run's model, at RUN/checkpoint, the others under RUN/<variant>/); log_to: extra epoch sinks
     ("tensorboard") besides RUN/metrics.jsonl; features_in: where the feature tables live
     (auto, memory, disk: load_tables); parallel_seeds: the seeds side by side (spom.seeds).
     Under torchrun, each model is trained by all the processes together (spom.distributed)."""
@@ -74,6 +75,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
             raise SpomError(f"{ds.root}: {required} episode {unlabelled[0]} has no label "
                             "('succeeded' is null); unlabelled data serves predict and eval --no-labels")
     preset = resolve_representation(preset, ds)
+    variants = tuple(variants or (preset.decoder.variant,))
     group = from_env(resolve_device(device))  # under torchrun: one of several processes
     if group is not None:
         device = group.device
@@ -123,12 +125,13 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=("contrasti
         for variant in variants:
             decoder = dataclasses.replace(preset.decoder, variant=variant)
             vpreset = dataclasses.replace(preset, decoder=decoder)
-            vdir = out if variant == "contrastive" else out / variant
+            vdir = out if variant == variants[0] else out / variant
             runs = []
             for seed, model, hist in models(variant, lambda seed, variant=variant: _logged(epochs, variant, seed)):
                 tcfg = dataclasses.replace(preset.train, seed=seed)
                 run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
-                       "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"]}
+                       "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"],
+                       "decoder_weights": hist["decoder_weights"]}
                 valid = validation_scores(model, tables["valid"], hist["temperature"], precision)
                 stream = choose_stream_confirm(model, pool, hist["temperature"], ds.split("valid"), cache,
                                                precision, preset)

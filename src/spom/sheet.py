@@ -77,7 +77,7 @@ def write_error_sheet(episodes, probs, threshold: float, stem: Path, k: int = 24
         e, p = episodes[i], float(probs[i])
         before, after = _thumb(e.before), _thumb(e.after)
         rows.append((before, after, _caption(e, p)))
-        answer = f"<td>{html.escape(answers[i])}</td>" if answers is not None else ""
+        answer = f"<td>{html.escape(answers[i] or '(no answer)')}</td>" if answers is not None else ""
         cells.append(f"<tr><td>{html.escape(e.id)}</td><td><img src='{_data_url(before)}'></td>"
                      f"<td><img src='{_data_url(after)}'></td><td>{html.escape(e.instruction)}</td>"
                      f"<td>{'success' if e.label else 'failure'}</td><td>{html.escape(e.failure_mode or '')}</td>"

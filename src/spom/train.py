@@ -19,6 +19,7 @@ from spom.distributed import sum_gradients, total_over_processes, whole_batch_no
 from spom.device import autocast, resolve_device
 from spom.errors import SpomError, require
 from spom.features.extract import prefetched
+from spom.model.bert_weights import load_encoder
 from spom.model.repformer import DecoderConfig, LambdaRepformer
 from spom.representation.assemble import FeatureTable
 from spom.representation.pool import BackbonePool
@@ -151,7 +152,36 @@ def make_model(decoder: DecoderConfig, table: FeatureTable, pool: BackbonePool |
     """A fresh model for the table's layout; its fine-tuned backbones are fresh copies of the
     pool's (each seed starts from the pretrained weights)."""
     backbones = {n: copy.deepcopy(pool.get(n)) for n in table.layout.fine_tuned}
-    return LambdaRepformer(decoder, table.layout, backbones)
+    model = LambdaRepformer(decoder, table.layout, backbones)
+    if decoder.init:
+        model.decoder_weights = load_encoder(model.single.encoder, decoder.init)
+    return model
+
+
+def projected_seconds(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
+                      pool: BackbonePool | None = None, device="cpu", precision: str = "fp32",
+                      probe: int = 4) -> tuple[float, float]:
+    """(seconds one seed's training would take, seconds one timed step of `probe` samples took):
+    one warm-up step, one timed, scaled per sample to cfg.epochs epochs of the training split
+    plus validation (a forward pass, a third of a step). Small probes use the hardware worse
+    than a full batch, so this errs long."""
+    device = resolve_device(device)
+    model = make_model(decoder, train, pool).to(device).train()
+    opt = make_optimizer(model, cfg)
+    idx = torch.arange(min(probe, len(train)))
+    step_s = 0.0
+    for _ in range(2):
+        started = time.perf_counter()
+        with autocast(device, precision):
+            loss = F.cross_entropy(model(*on_device(train.batch(idx), device)).float(), train.labels[idx].to(device))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        step_s = time.perf_counter() - started
+    per_sample = step_s / len(idx)
+    return per_sample * cfg.epochs * (len(train) + len(valid) / 3), step_s
 
 
 def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generator, candidates) -> list:
@@ -249,4 +279,5 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     model.load_state_dict(best_state)
     model.eval()
     temperature = fit_temperature(predict_logits(model, valid, precision=precision), valid.labels)
-    return model, {"best": best, "history": history, "temperature": temperature}
+    return model, {"best": best, "history": history, "temperature": temperature,
+                   "decoder_weights": model.decoder_weights}

@@ -39,7 +39,10 @@ def summarise(table: Table, results: dict, seeds: list[int]) -> dict:
                    sensitivity_mean_drop=_ms([s.get("mean_drop") for s in sens]),
                    sensitivity_flip_rate=_ms([s.get("flip_rate") for s in sens]),
                    per_failure_mode={k: _ms([x["per_failure_mode"].get(k) for x in m]) for k in modes},
-                   cells=[str(Path("cells") / row.slug / f"seed{c['seed']}.json") for c in cells])
+                   cells=[str(Path("cells") / row.slug / f"seed{c['seed']}.json") for c in cells],
+                   error_sheets=[str(Path("cells") / row.slug / Path(c["error_sheet"]["html"]).name) for c in cells])
+        if "decoder_weights" in cells[0].get("extra", {}):
+            out["decoder_weights"] = cells[0]["extra"]["decoder_weights"]
         if not out["sensitivity_mean_drop"] and sens[0].get("reason"):
             out["sensitivity_reason"] = sens[0]["reason"]
         rows.append(out)
@@ -92,6 +95,15 @@ def markdown(summary: dict) -> str:
              f"({summary['best']}), paired bootstrap over test episodes; McNemar pooled over seeds.", "",
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(c.replace("|", "\\|") for c in _cells(r)) + " |" for r in summary["rows"]]
+    ran = [r for r in summary["rows"] if r["status"] == "ok"]
+    pretrained = [r for r in ran if r.get("decoder_weights", "trained from scratch") != "trained from scratch"]
+    if any("decoder_weights" in r for r in ran):
+        lines += ["", "Model rows' decoders were trained from scratch on the frozen features"
+                  + (", except: " + "; ".join(f"{r['name']}: {r['decoder_weights']}" for r in pretrained)
+                     if pretrained else " (none started from pretrained decoder weights).")]
+    if ran:
+        lines += ["", "Hardest errors (before / after, instruction, label, P(success)) of each row's first seed: "
+                  + ", ".join(f"[{r['name']}]({r['error_sheets'][0]})" for r in ran) + "."]
     modes = sorted({k for r in summary["rows"] if r["status"] == "ok" for k in r["per_failure_mode"]})
     if modes:
         lines += ["", "Accuracy % per failure mode:", "", "| row | " + " | ".join(modes) + " |",

@@ -1,6 +1,7 @@
 """Running a table's (row, seed) cells on a dataset's fixed splits. Every model row reads its
 features through one feature cache, and rows with the same representation share the tables in
-memory. A finished cell is OUT/cells/<row>/seed<k>.json, written atomically: a rerun keeps it
+memory. A finished cell is OUT/cells/<row>/seed<k>.json (beside it seed<k>_errors.html / .png,
+its most confident errors: spom.sheet), written atomically: a rerun keeps it
 (when the row, its preset, the dataset and the seed are unchanged) and runs only what is missing."""
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from spom.bench.tables import Row, Table, sr_backbone_rows
 from spom.data.layout import Dataset, fingerprint
 from spom.errors import SpomError
 from spom.runlog import log
+from spom.sheet import write_error_sheet
 
 THRESHOLD = 0.5
 
@@ -37,6 +39,7 @@ class Bench:
     device: object = "cpu"
     precision: str = "fp32"
     progress: bool = True
+    max_cell_minutes: float = 60.0  # a model row projected to train longer a seed is not run (0: no limit)
     _tables: dict = field(default_factory=dict)  # representation → (tables, pool): shared by rows
 
     def cell_path(self, row: Row, seed: int) -> Path:
@@ -60,6 +63,9 @@ def row_preset(bench: Bench, table: Table, row: Row):
 
     name = row.preset or table.preset or bench.preset
     preset = get_preset(name)
+    if row.model is not None:  # another preset's decoder and training, on this preset's representation
+        model = get_preset(row.model)
+        preset = dataclasses.replace(preset, decoder=model.decoder, train=model.train)
     if row.slots is not None:
         rep = preset.representation
         if "ar" in row.slots and not rep.ar:
@@ -76,7 +82,8 @@ def row_preset(bench: Bench, table: Table, row: Row):
             raise NotRun("not available in this preset: no image backbone to unfreeze")
         preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, unfreeze=list(names)))
     preset = apply_settings(preset, row.set)
-    preset = dataclasses.replace(preset, decoder=dataclasses.replace(preset.decoder, variant=row.variant))
+    if row.variant is not None:
+        preset = dataclasses.replace(preset, decoder=dataclasses.replace(preset.decoder, variant=row.variant))
     return resolve_representation(preset, bench.ds)
 
 
@@ -123,13 +130,20 @@ def run_model(bench: Bench, preset, row: Row, seed: int) -> dict:
     from spom.evaluate import episode_report, instruction_sensitivity
     from spom.experiment import cost_warning
     from spom.seeds import trained
-    from spom.train import predict_logits, probs_from_logits
+    from spom.train import predict_logits, probs_from_logits, projected_seconds
 
     ds = bench.ds
     if preset.train.unfreeze:
         log.warning(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
                                  preset.train.epochs, 1))
     tables, pool = _tables(bench, preset)
+    cfg = dataclasses.replace(preset.train, seed=seed)
+    projected, step_s = projected_seconds(preset.decoder, cfg, tables["train"], tables["valid"], pool, pool.device,
+                                          bench.precision)
+    if bench.max_cell_minutes and projected > 60 * bench.max_cell_minutes:
+        raise NotRun(f"would train about {_duration(projected)} a seed on {pool.device} (a step of 4 episodes took "
+                     f"{step_s:.2f} s), over --max-cell-minutes {bench.max_cell_minutes:g}; run it on a GPU or raise "
+                     "the limit")
     ((_, model, hist),) = trained(preset.decoder, preset.train, tables["train"], tables["valid"],
                                   [e.task for e in ds.split("train")], [seed], parallel=False, device=pool.device,
                                   desc=f"{row.name} seed {seed}", pool=pool, precision=bench.precision,
@@ -142,7 +156,14 @@ def run_model(bench: Bench, preset, row: Row, seed: int) -> dict:
     return _result(test, probs, None, report, sens,
                    {"valid_accuracy": hist["best"]["valid_accuracy"], "best_epoch": hist["best"]["epoch"],
                     "temperature": hist["temperature"], "representations": preset.representation.used(
-                        preset.train.unfreeze)})
+                        preset.train.unfreeze), "decoder_weights": hist["decoder_weights"],
+                    "projected_train_s": round(projected, 1)})
+
+
+def _duration(seconds: float) -> str:
+    if seconds >= 5400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 60:.0f} min" if seconds >= 90 else f"{seconds:.1f} s"
 
 
 def run_majority(bench: Bench, row: Row, seed: int) -> dict:
@@ -197,7 +218,7 @@ def run_judge(bench: Bench, row: Row, seed: int) -> dict:
     return _result(run.episodes, run.probs, run.correct, report,
                    {"n": 0, "mean_drop": None, "flip_rate": None, "reason": "not measured for judges"},
                    {k: report[k] for k in ("abstention_rate", "abstentions", "accuracy_answered", "auroc_from")}
-                   | {"judge": report["judge"]["id"], "requests": run.counts})
+                   | {"judge": report["judge"]["id"], "requests": run.counts, "answers": run.answers})
 
 
 def run_cell(bench: Bench, table: Table, row: Row, seed: int) -> dict:
@@ -225,7 +246,10 @@ def run_cell(bench: Bench, table: Table, row: Row, seed: int) -> dict:
     cell = {"row": row.name, "kind": row.kind, "seed": seed, "key": key,
             "preset": preset.name if preset is not None else None, **result,
             "wall_s": round(time.perf_counter() - start, 3)}
-    atomic_write_json(path, cell)
+    by_id = {e.id: e for e in bench.ds.split("test")}
+    cell["error_sheet"] = write_error_sheet([by_id[i] for i in result["episodes"]], result["p_success"], THRESHOLD,
+                                            path.with_suffix(""), answers=result.get("extra", {}).get("answers"))
+    atomic_write_json(path, cell)  # last: a cell on disk has its sheet
     return cell
 
 

@@ -1,6 +1,6 @@
 """Bench tables: rows to run over seeds, from a TOML file or built in (docs/bench.md).
 
-A row is a model (a preset, then ablation overrides: slots, sr, unfreeze, `set` overrides,
+A row is a model (a preset, then ablation overrides: model, slots, sr, unfreeze, `set` overrides,
 variant) or a baseline (majority, xiao, judge:<backend spec> with style / shots / base_url).
 The built-in tables are data (BUILTIN) in the same shape a TOML file has, except sr-backbones,
 whose rows are the preset's own SR sources."""
@@ -16,10 +16,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from spom.errors import SpomError
+from spom.model.repformer import VARIANTS
 
-VARIANTS = ("contrastive", "after_only", "instruction_only")
 BASELINES = ("majority", "xiao")
-MODEL_KEYS = {"name", "preset", "variant", "slots", "sr", "set", "unfreeze"}
+MODEL_KEYS = {"name", "preset", "model", "variant", "slots", "sr", "set", "unfreeze"}
 JUDGE_KEYS = {"name", "baseline", "style", "shots", "base_url", "api_key_env"}
 TABLE_KEYS = {"name", "title", "preset", "row"}
 
@@ -29,7 +29,8 @@ class Row:
     name: str
     baseline: str | None = None  # None: a model row
     preset: str | None = None  # model rows: None = the table's, else --preset
-    variant: str = "contrastive"
+    model: str | None = None  # a preset whose [decoder] and [train] the row takes (representation: the preset's)
+    variant: str | None = None  # None: the decoder's own
     slots: list[str] | None = None
     sr: list[str] | None = None
     set: list[str] = field(default_factory=list)
@@ -53,7 +54,7 @@ class Row:
     def spec(self) -> dict:
         """What the row's results depend on (besides the dataset, seed and preset): a cell made
         under another spec is run again."""
-        return {k: v for k, v in asdict(self).items() if v not in (None, [], 0) or k == "variant"}
+        return {k: v for k, v in asdict(self).items() if v not in (None, [], 0)}
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,9 @@ BUILTIN = {
             {"name": "instruction only", "variant": "instruction_only"},
             {"name": "majority class", "baseline": "majority"},
             {"name": "Xiao et al. style", "baseline": "xiao"},
+            {"name": "UNITER-style, 4 layers", "variant": "single_stream", "set": ["decoder.enc_layers=4"]},
+            {"name": "UNITER-style base", "model": "uniter-base"},
+            {"name": "UNITER-style large", "model": "uniter-large"},
             {"name": "GPT-4V style zero-shot", "baseline": "judge:openai:gpt-4o", "style": "gpt4v", "shots": 0},
             {"name": "GPT-4V style few-shot", "baseline": "judge:openai:gpt-4o", "style": "gpt4v", "shots": 6},
             {"name": "Gemini zero-shot", "baseline": "judge:gemini:gemini-1.5-pro", "style": "gemini", "shots": 0},
@@ -180,7 +184,7 @@ def _row(d: dict, where: str) -> Row:
         raise SpomError(f"{where}: unknown field {unknown[0]!r} for a "
                         f"{'model' if baseline is None else str(baseline).split(':')[0]} row "
                         f"(known: {', '.join(sorted(known))})")
-    for key in ("preset", "style", "base_url", "api_key_env"):
+    for key in ("preset", "model", "style", "base_url", "api_key_env"):
         if key in d and not (isinstance(d[key], str) and d[key]):
             raise SpomError(f"{where}: field {key!r} must be a non-empty string")
     for key in ("slots", "sr", "set", "unfreeze"):
@@ -190,7 +194,7 @@ def _row(d: dict, where: str) -> Row:
         raise SpomError(f"{where}: field 'variant' must be one of {', '.join(VARIANTS)} (got {d['variant']!r})")
     if "shots" in d and d["shots"] not in (0, 6):
         raise SpomError(f"{where}: field 'shots' must be 0 or 6 (got {d['shots']!r})")
-    return Row(name=name.strip(), baseline=baseline, preset=d.get("preset"), variant=d.get("variant", "contrastive"),
+    return Row(name=name.strip(), baseline=baseline, preset=d.get("preset"), model=d.get("model"), variant=d.get("variant"),
                slots=d.get("slots"), sr=d.get("sr"), set=list(d.get("set", [])), unfreeze=d.get("unfreeze"),
                style=d.get("style"), shots=d.get("shots", 0), base_url=d.get("base_url"),
                api_key_env=d.get("api_key_env"))

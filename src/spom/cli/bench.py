@@ -19,6 +19,9 @@ def register(sub) -> None:
                     "table.md, table.csv, table.json, table.png (default: runs/bench/<TABLE>)")
     be.add_argument("--preset", default="offline", help="the preset of model rows that name none: a built-in "
                     "preset or a .toml file (default: %(default)s)")
+    be.add_argument("--max-cell-minutes", type=float, default=60.0,
+                    help="a model row whose training is projected (one step timed) to take longer a seed is not run, "
+                         "with the projection; 0: no limit (default: %(default)s)")
     runtime_args(be)
     be.set_defaults(func=run)
 
@@ -32,6 +35,8 @@ def run(a) -> None:
     from spom.metrics import format_mean_std
 
     at_least("--seeds", a.seeds, 1)
+    if not a.max_cell_minutes >= 0:  # NaN too
+        raise SpomError(f"--max-cell-minutes must be at least 0 (got {a.max_cell_minutes})")
     table = load_table(a.table)
     out = Path(a.out) if a.out else Path("runs") / "bench" / table.name
     if out.exists() and not out.is_dir():
@@ -41,7 +46,7 @@ def run(a) -> None:
     device = resolve_device(a.device)
     table = expand(table, a.preset)
     ds = read_data(a)
-    bench = Bench(ds, out, Path(cache_dir(a)), a.preset, device, a.precision)
+    bench = Bench(ds, out, Path(cache_dir(a)), a.preset, device, a.precision, max_cell_minutes=a.max_cell_minutes)
     seeds = list(range(a.seeds))
     summary = summarise(table, run_table(bench, table, seeds), seeds)
     files = write_outputs(summary, out)

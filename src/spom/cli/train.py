@@ -90,10 +90,11 @@ def run(a) -> None:
                         parallel_seeds=a.parallel_seeds)
     if not summary:  # a torchrun process other than the first: that one reports
         return
-    m = summary["models"]["contrastive"]
+    m = next(iter(summary["models"].values()))  # the run's model (the preset's variant)
     line = f"valid accuracy {format_mean_std(m['valid_accuracy'])}"
     if "test_accuracy" in m:
         line += f", test accuracy {format_mean_std(m['test_accuracy'])} over seeds {a.seeds}"
     print(line)
     print(f"representations used: {json.dumps(summary['representations'])}")
+    print(f"model: {m['name']}; decoder weights: {m['runs'][0]['decoder_weights']}")
     print(f"checkpoint: {Path(a.out) / 'checkpoint'} (seed {m['selected_seed']}, best validation)")

@@ -8,6 +8,11 @@
 attention="self" (the paper's attention ablation) replaces each encoder-decoder Transformer by
 one stack of self-attention layers over [src; tgt], whose tgt positions are the stage's output.
 
+variant="single_stream" is the UNITER-style baseline (docs/baselines.md): no stages, one BERT-layout
+encoder over [CLS; λ(before); λ(after); instruction], each part with a segment embedding, the
+[CLS] position to the head. Its layers can start from a UNITER (or any BERT) checkpoint
+(model/bert_weights.py, decoder.init).
+
 Every feature source has its own Linear to d_model; the token layout (representation/layout.py)
 says which sources, in which order. Image backbones that are fine-tuned (the paper's unfrozen
 table) live inside the model and run on preprocessed pixels in the forward pass, so the loss
@@ -25,7 +30,7 @@ from spom.errors import require
 from spom.model.pretrained import PretrainedModel
 from spom.representation.layout import TokenLayout, pixel_key, slot_tensor
 
-VARIANTS = ("contrastive", "after_only", "instruction_only")
+VARIANTS = ("contrastive", "after_only", "instruction_only", "single_stream")
 ATTENTIONS = ("cross", "self")
 
 
@@ -36,6 +41,7 @@ class DecoderConfig:
 
     # contrastive: the λ-Repformer (before→after, then language→difference).
     # after_only / instruction_only: sanity models that see less (same code, stages skipped).
+    # single_stream: the UNITER-style baseline, one encoder of enc_layers layers (dec_layers unused).
     variant: str = "contrastive"
     d_model: int = 128
     n_heads: int = 4
@@ -54,6 +60,9 @@ class DecoderConfig:
     # "cross": each stage an encoder-decoder Transformer (the public code). "self": the paper's
     # attention ablation, self-attention over [src; tgt] at the same parameter budget.
     attention: str = "cross"
+    # single_stream only: BERT-layout encoder weights to start from (a UNITER .pt, a BERT
+    # model.safetensors or its folder). Empty: trained from scratch on the frozen features.
+    init: str = ""
 
     def __post_init__(self):
         require(self.variant in VARIANTS, "decoder.variant", f"must be one of {', '.join(VARIANTS)}", self.variant)
@@ -65,6 +74,9 @@ class DecoderConfig:
                     "must be an integer of at least 1", v)
         require(self.d_model % self.n_heads == 0, "decoder.n_heads", f"must divide d_model ({self.d_model})",
                 self.n_heads)
+        require(isinstance(self.init, str), "decoder.init", "must be a path (a string)", self.init)
+        require(not self.init or self.variant == "single_stream", "decoder.init",
+                f"is for the single_stream variant only (this decoder's is {self.variant!r})", self.init)
         require(isinstance(self.dropout, (int, float)) and 0.0 <= self.dropout < 1.0, "decoder.dropout",
                 "must be a number in [0, 1)", self.dropout)
 
@@ -143,6 +155,34 @@ class SelfAttentionStage(nn.Module):
         return self.stack(torch.cat([src, tgt], dim=1), src_key_padding_mask=pad)[:, src.shape[1]:]
 
 
+class SingleStream(nn.Module):
+    """UNITER's single stream over already projected tokens: segment embeddings (before, after,
+    instruction), a learned [CLS], LayerNorm and dropout as BERT's embeddings end, then
+    enc_layers BERT layers (post-LN, GELU, LayerNorm eps 1e-12, no final norm: the layout
+    model/bert_weights.py loads UNITER's weights into). Returns the [CLS] position."""
+
+    SEGMENTS = 3
+
+    def __init__(self, cfg: DecoderConfig):
+        super().__init__()
+        d = cfg.d_model
+        self.cls = nn.Parameter(torch.zeros(1, 1, d))
+        self.segment = nn.Embedding(self.SEGMENTS, d)
+        nn.init.normal_(self.segment.weight, std=0.02)  # BERT's initialisation: small beside the tokens
+        self.norm = nn.LayerNorm(d, eps=1e-12)
+        self.dropout = nn.Dropout(cfg.dropout)
+        layer = nn.TransformerEncoderLayer(d, cfg.n_heads, cfg.ff, cfg.dropout, activation="gelu",
+                                           layer_norm_eps=1e-12, batch_first=True)
+        self.encoder = nn.TransformerEncoder(layer, cfg.enc_layers, enable_nested_tensor=False)
+
+    def forward(self, parts: list[torch.Tensor], pads: list[torch.Tensor | None]) -> torch.Tensor:
+        """parts: B×T_i×d in segment order; pads: their padding masks (None: no padding)."""
+        cls = self.cls.expand(len(parts[0]), -1, -1)
+        x = torch.cat([cls] + [p + self.segment.weight[i] for i, p in enumerate(parts)], dim=1)
+        pad = torch.cat([_no_pad(cls)] + [_no_pad(p) if m is None else m for p, m in zip(parts, pads)], dim=1)
+        return self.encoder(self.dropout(self.norm(x)), src_key_padding_mask=pad)[:, 0]
+
+
 def _no_pad(x: torch.Tensor) -> torch.Tensor:
     return torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device)
 
@@ -163,6 +203,7 @@ def _attend(stage: nn.Module, src, tgt, src_pad=None, tgt_pad=None, memory=None)
 
 class LambdaRepformer(PretrainedModel):
     config_class = DecoderConfig
+    decoder_weights = "trained from scratch"  # or what model/bert_weights.py loaded (train.make_model)
 
     def __init__(self, cfg: DecoderConfig, layout: TokenLayout, backbones: dict | None = None):
         """backbones: name → TrainableImageBackbone for each of layout.fine_tuned."""
@@ -174,8 +215,10 @@ class LambdaRepformer(PretrainedModel):
         self.text = Projection(text, d, cfg.token_embeddings)
         self.contrast = _stage(cfg) if cfg.variant == "contrastive" else None
         self.difference = nn.Linear(d, d) if self.contrast is not None and cfg.explicit_difference else None
-        self.align = _stage(cfg)
-        self.pool = AttentionPool(d)
+        single = cfg.variant == "single_stream"
+        self.single = SingleStream(cfg) if single else None
+        self.align = _stage(cfg) if not single else None
+        self.pool = AttentionPool(d) if not single else None
         self.head = nn.Sequential(nn.Linear(d, cfg.head_hidden), nn.BatchNorm1d(cfg.head_hidden),
                                   nn.ReLU(), nn.Linear(cfg.head_hidden, 2))
         backbones = backbones or {}
@@ -237,9 +280,9 @@ class LambdaRepformer(PretrainedModel):
         (stream.py). Training leaves the memories to decide, so every operation, dropout draw and
         gradient sum happens in the order of the published forward (same numbers to the bit)."""
         ctx = {"lang": self.text(texts), "pad": ~text_mask}
-        if self.cfg.variant == "contrastive":
+        if self.cfg.variant in ("contrastive", "single_stream"):
             ctx["hb"] = self.image(before)
-        if memories:
+        if memories and self.single is None:
             if "hb" in ctx and not isinstance(self.contrast, SelfAttentionStage):
                 ctx["memory_before"] = self.contrast.encoder(ctx["hb"])
             if not isinstance(self.align, SelfAttentionStage):
@@ -249,6 +292,8 @@ class LambdaRepformer(PretrainedModel):
     def decide(self, ctx: dict, after: dict) -> torch.Tensor:
         """Logits for the after image's slots, given context(before, instruction)."""
         lang, pad = ctx["lang"], ctx["pad"]
+        if self.single is not None:
+            return self.head(self.single([ctx["hb"], self.image(after), lang], [None, None, pad]))
         if self.cfg.variant == "contrastive":
             hb, ha = ctx["hb"], self.image(after)
             if self.difference is not None:

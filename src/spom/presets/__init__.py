@@ -155,8 +155,11 @@ def load_preset_file(path) -> Preset:
 
 
 def apply_settings(preset: Preset, settings: list[str]) -> Preset:
-    """`--set section.field=value` overrides, in order. The value is read as TOML (1e-4, true,
-    ["a:b"], "text"); a bare word that is not TOML is a string (--set decoder.attention=self)."""
+    """`--set section.field=value` overrides, in order (a later one of a field wins). The value is
+    read as TOML (1e-4, true, ["a:b"], "text"); a bare word that is not TOML is a string (--set
+    decoder.attention=self). A section's fields change together, so checks between fields
+    (n_heads divides d_model) see all of them."""
+    changes: dict[str, dict] = {}
     for item in settings:
         key, sep, text = item.partition("=")
         section, dot, name = key.strip().partition(".")
@@ -170,7 +173,9 @@ def apply_settings(preset: Preset, settings: list[str]) -> Preset:
             value = text.strip()
         except SpomError as e:
             raise SpomError(f"--set {item!r}: {e}") from None
-        preset = preset.with_values(section, {name: value}, "--set")
+        changes.setdefault(section, {})[name] = value
+    for section, values in changes.items():
+        preset = preset.with_values(section, values, "--set")
     return preset
 
 
