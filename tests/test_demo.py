@@ -23,6 +23,10 @@ def test_demo_end_to_end(tmp_path, capsys):
         assert c["n"] == report["n"] and 0 <= c["only_a_correct"] + c["only_b_correct"] <= c["n"]
         assert 0 < c["p_value"] <= 1 and f"{c['only_a_correct']} test episodes right only for λ-Repformer" in text
     assert report["representations"]["SR"] and report["representations"]["AR"] == []
+    # the test episodes again, from cameras training never saw: reported beside test
+    held = report["seeds"]["contrastive"]["held_out"]["test-camera"]
+    assert held["n"] == report["n"] and 0 <= held["accuracy"]["mean"] <= 1
+    assert "SP-MW test-camera split (held out: cameras corner" in text
     # operating points chosen on validation, realised on test against their targets
     points = report["operating_points"]
     assert set(points) == {"default", "accuracy", "precision:0.95", "recall:0.95", "conformal:0.1"}

@@ -185,3 +185,82 @@ def test_cli_builds_and_reports_bad_task(tmp_path, capsys):
     assert main(["data", "metaworld", "--out", str(tmp_path / "bad"), "--tasks", "drawer-opne"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "drawer-opne" in err[0]
+
+
+RANDOMISED = {**ARGS, "randomize": "full", "heldout_cameras": ["corner2", "corner3"]}
+
+
+@pytest.fixture(scope="module")
+def randomised(tmp_path_factory) -> Path:
+    return build_metaworld(tmp_path_factory.mktemp("mwr") / "SP-MW", workers=1, **RANDOMISED)
+
+
+def test_the_default_build_records_no_scene(built):
+    info = json.loads((built / "info.json").read_text())
+    assert not any("scene" in e or "of_episode" in e for e in info.values())
+    assert "randomize" not in json.loads((built / "card.json").read_text())["build"]
+
+
+def test_a_randomised_build_draws_a_scene_per_episode_shared_by_its_images(randomised, built):
+    ds = read_dataset(randomised)
+    plain = read_dataset(built)
+    scenes = [e.extra["scene"] for e in ds.all_episodes()]
+    assert all(s["level"] == "full" for s in scenes)
+    assert len({json.dumps(s, sort_keys=True) for s in scenes}) == len(scenes)  # episodes differ
+    for e, p in zip(ds.split("test"), plain.split("test")):
+        assert e.id == p.id and e.label == p.label and e.instruction == p.instruction  # same rollouts
+        ours, theirs = np.asarray(Image.open(e.before), dtype=float), np.asarray(Image.open(p.before), dtype=float)
+        assert np.abs(ours - theirs).mean() > 3  # seen otherwise
+    card = json.loads((randomised / "card.json").read_text())
+    assert card["build"]["randomize"] == "full" and card["build"]["heldout_cameras"] == ["corner2", "corner3"]
+
+
+def test_held_out_cameras_see_every_test_episode_and_nothing_else(randomised):
+    ds = read_dataset(randomised)
+    test, moved = ds.split("test"), ds.split("test-camera")
+    assert [e.id for e in moved] == [f"{e.id}-heldout" for e in test]
+    for e, m in zip(test, moved):
+        assert m.extra["of_episode"] == e.id and m.label == e.label and m.instruction == e.instruction
+        assert m.extra["camera"] in ("corner2", "corner3") and e.extra["camera"] == "corner"
+        assert m.extra["scene"] != e.extra["scene"] and not m.frames
+    seen_in_training = {e.extra["camera"] for s in ("train", "valid") for e in ds.split(s)}
+    assert seen_in_training == {"corner"}
+
+
+def test_a_randomised_build_is_deterministic_and_resumes(randomised, tmp_path):
+    again = build_metaworld(tmp_path / "parallel", workers=2, **RANDOMISED)
+    assert files(again) == files(randomised)
+    short = build_metaworld(tmp_path / "short", workers=1, **{**RANDOMISED, "episodes": 5})
+    # a kill between an episode and its held-out copy: the copy is made on the rerun
+    info = json.loads((short / "info.json").read_text())
+    copy = next(n for n in info if n.endswith("-heldout"))
+    del info[copy]
+    (short / "info.json").write_text(json.dumps(info))
+    import shutil
+
+    shutil.rmtree(short / "test-camera" / copy)
+    extended = build_metaworld(short, workers=1, **RANDOMISED)
+    assert files(extended) == files(randomised)
+
+
+@pytest.mark.parametrize("kwargs, bad", [({"heldout_cameras": ["corner"]}, "also a training camera"),
+                                         ({"heldout_cameras": ["side"]}, "side"),
+                                         ({"randomize": "heavy"}, "--randomize")])
+def test_bad_scene_options_are_named(tmp_path, kwargs, bad):
+    with pytest.raises(SpomError, match=bad):
+        build_metaworld(tmp_path / "x", episodes=2, progress=False, **kwargs)
+    assert not (tmp_path / "x").exists()
+
+
+def test_held_out_cameras_can_be_added_to_a_build_made_without_them(built, tmp_path):
+    import shutil
+
+    out = tmp_path / "grown"
+    shutil.copytree(built, out)
+    grown = build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner3"]})
+    ds = read_dataset(grown)
+    assert len(ds.split("test-camera")) == len(ds.split("test")) > 0
+    assert {k: v for k, v in files(grown).items() if k.startswith(("train/", "valid/", "test/"))} == \
+        {k: v for k, v in files(built).items() if k.startswith(("train/", "valid/", "test/"))}
+    with pytest.raises(SpomError, match="another build"):  # but not swapped for others once there
+        build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner2"]})

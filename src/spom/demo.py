@@ -20,6 +20,7 @@ from spom.presets import get_preset
 
 DEMO_EPISODES = 1200
 DEMO_SEEDS = (0, 1, 2)
+DEMO_HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes from cameras training never sees
 
 
 def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = None, device="auto",
@@ -31,7 +32,8 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     out = Path(out)
     seeds = tuple(seeds or DEMO_SEEDS)
     t0 = time.time()
-    data = build_metaworld(out / "data", episodes=episodes or DEMO_EPISODES, seed=0)
+    data = build_metaworld(out / "data", episodes=episodes or DEMO_EPISODES, seed=0,
+                           heldout_cameras=DEMO_HELDOUT_CAMERAS)
     ds = read_dataset(data, strict=True)
     t_data = time.time() - t0
     preset = get_preset("offline")
@@ -44,6 +46,12 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     for entry in summary["models"].values():
         print(f"  {entry['name']:<18} accuracy {format_mean_std(entry['test_accuracy'])}   "
               f"swap accuracy {_fmt(entry.get('test_swap_accuracy'))}")
+    for split, held in summary["models"]["contrastive"].get("held_out", {}).items():
+        print(f"SP-MW {split} split (held out: {describe_held_out(ds, split)}), {held['n']} episodes:")
+        for entry in summary["models"].values():
+            h = entry["held_out"][split]
+            print(f"  {entry['name']:<18} accuracy {format_mean_std(h['accuracy'])}"
+                  + (f"   AUROC {format_mean_std(h['auroc'], pct=False)}" if "auroc" in h else ""))
     main = summary["models"]["contrastive"]
     print(f"instruction-swap accuracy (λ-Repformer): {_fmt(main.get('test_swap_accuracy'))}")
     print("instruction sensitivity (each successful test episode asked again with another task's instruction):")
@@ -73,7 +81,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
               "device": summary["device"],
               "swap_accuracy": swap_accuracy(main["selected_test"]),
               "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "test_instruction_sensitivity",
-                                                     "valid_accuracy")
+                                                     "valid_accuracy", "held_out")
                         if k in entry} for name, entry in summary["models"].items()},
               "comparisons": summary["comparisons"],
               "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},
@@ -81,6 +89,12 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     atomic_write_json(out / "report.json", report)
     print(f"wrote {out / 'report.json'} and {out / 'checkpoint'} in {time.time() - t0:.0f} s")
     return report
+
+
+def describe_held_out(ds, split: str) -> str:
+    if split == "test-camera":
+        return "cameras " + ", ".join(sorted({e.extra.get("camera", "?") for e in ds.split(split)}))
+    return split
 
 
 def _fmt(ms: dict | None) -> str:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from spom.atomic import atomic_write_json, copy_dir, writing
-from spom.data.layout import Dataset, fingerprint
+from spom.data.layout import OOD_SPLITS, Dataset, fingerprint
 from spom.device import describe, resolve_device
 from spom.distributed import from_env, main_first
 from spom.errors import SpomError
@@ -87,8 +87,11 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
         log.warning(cost_warning(preset.train.unfreeze, len(ds.split("train")), len(ds.split("valid")),
                          preset.train.epochs, len(seeds)))
     with main_first(group):
-        tables, pool, cache = load_tables(ds, preset, cache_dir, progress=progress and (group is None or group.main),
+        tables, pool, cache = load_tables(ds, preset, cache_dir, ("train", "valid", "test") + OOD_SPLITS,
+                                          progress=progress and (group is None or group.main),
                                           pool=pool, features_in=features_in)
+    # held-out splits (cameras, tasks, platform training never saw): reported beside test
+    ood = [s for s in OOD_SPLITS if ds.splits.get(s) and all(e.label is not None for e in ds.split(s))]
     train_tasks = [e.task for e in ds.split("train")]
 
     def models(variant, on_epoch=None):  # (seed, model, history) of each seed, in order
@@ -145,6 +148,9 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                     run["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points,
                                                                                "instruction_sensitivity": sensitivity})
                     test_probs[variant, seed] = probs
+                for split in ood:
+                    run.setdefault("held_out", {})[split] = held_out_scores(model, tables[split], ds.split(split),
+                                                                            hist["temperature"], precision)
                 ckpt = model.save_pretrained(vdir / f"seed{seed}" / "checkpoint",
                                              dataclasses.replace(vpreset, train=tcfg).to_dict(),
                                              {**meta_base, "temperature": hist["temperature"],
@@ -167,6 +173,10 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                     entry["test_instruction_sensitivity"] = {k: mean_std([x[k] for x in sens])
                                                              for k in ("mean_drop", "flip_rate")}
                 entry["selected_test"] = best["test"]
+            if ood:
+                entry["held_out"] = {s: {k: mean_std([r["held_out"][s][k] for r in runs])
+                                         for k in ("accuracy", "auroc", "ece") if None not in
+                                         [r["held_out"][s][k] for r in runs]} | {"n": len(ds.split(s))} for s in ood}
                 save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
             summary["models"][variant] = entry
     finally:
@@ -185,6 +195,14 @@ def _logged(epochs: EpochLog, variant: str, seed: int):
         with writing(epochs.path):
             write(record)
     return on_epoch
+
+
+def held_out_scores(model, table, episodes, temperature: float, precision: str) -> dict:
+    """A held-out split's headline figures (its full report: spom eval --split)."""
+    probs = probs_from_logits(predict_logits(model, table, precision=precision), temperature)
+    r = episode_report(episodes, probs, THRESHOLD)
+    return {"n": r["n"], "accuracy": r["accuracy"], "auroc": r["auroc"], "ece": r["ece"],
+            **({"per_camera": {k: v["accuracy"] for k, v in r["per_camera"].items()}} if "per_camera" in r else {})}
 
 
 def validation_scores(model, table, temperature: float, precision: str) -> dict:

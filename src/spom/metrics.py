@@ -33,6 +33,7 @@ def classification_report(
     threshold: float = 0.5,
     tasks=None,
     failure_modes=None,
+    cameras=None,
     n_bins: int = 10,
     n_boot: int = 1000,
     seed: int = 0,
@@ -40,7 +41,8 @@ def classification_report(
     """All metrics for one set of predictions, as a JSON-ready dict.
 
     labels: bools (True = success); probs: P(success) in [0, 1]. tasks / failure_modes are
-    optional per-sample names; without them per_task / per_failure_mode are {}. In
+    optional per-sample names; without them per_task / per_failure_mode are {}; with cameras
+    (per-sample camera names) per_camera is added. In
     per_failure_mode a sample with failure mode None goes under "success" if it succeeded,
     else under "unknown". accuracy_ci95 is a seeded percentile bootstrap over samples.
     """
@@ -55,6 +57,7 @@ def classification_report(
         raise SpomError(f"n_boot must be an integer >= 1, got {n_boot!r}")
     tasks = _check_names(tasks, n, "tasks")
     failure_modes = _check_names(failure_modes, n, "failure_modes")
+    cameras = _check_names(cameras, n, "cameras")
 
     pred = p >= threshold
     correct = pred == y
@@ -66,14 +69,11 @@ def classification_report(
     # Balanced accuracy: mean recall over the classes that are present.
     class_recalls = ([recall] if tp + fn else []) + ([_ratio(tn, tn + fp)] if tn + fp else [])
 
-    per_task = {}
-    if tasks is not None:
-        for key, idx in _groups([UNKNOWN if t is None else str(t) for t in tasks]):
-            per_task[key] = {
-                "n": len(idx),
-                "accuracy": float(correct[idx].mean()),
-                "confusion": _confusion(y[idx], pred[idx]),
-            }
+    def per(names) -> dict:
+        return {key: {"n": len(idx), "accuracy": float(correct[idx].mean()), "confusion": _confusion(y[idx], pred[idx])}
+                for key, idx in _groups([UNKNOWN if t is None else str(t) for t in names])}
+
+    per_task = per(tasks) if tasks is not None else {}
     per_mode = {}
     if failure_modes is not None:
         keys = [
@@ -97,6 +97,7 @@ def classification_report(
         "confusion": conf,
         "per_task": per_task,
         "per_failure_mode": per_mode,
+        **({"per_camera": per(cameras)} if cameras is not None else {}),
         "accuracy_ci95": _bootstrap_ci(correct, n_boot, seed),
     }
 

@@ -20,6 +20,12 @@ def register(sub) -> None:
                     help="Meta-World tasks, e.g. drawer-open drawer-close (default: the 27 reliable ones)")
     mw.add_argument("--camera", nargs="+", default=["corner"],
                     help="one or more cameras; with several, each episode uses one of them" + D)
+    mw.add_argument("--heldout-cameras", nargs="*", default=[], metavar="CAMERA",
+                    help="also write every test episode seen from one of these cameras (never a training one) "
+                         "to the split test-camera, e.g. corner2 corner3 (default: none)")
+    mw.add_argument("--randomize", choices=["none", "light", "full"], default="none",
+                    help="per-episode camera pose, lighting and camera effects (blur, noise, JPEG, resolution); "
+                         "before and after share them" + D)
     mw.add_argument("--size", type=int, default=224, help="image width and height in pixels" + D)
     mw.add_argument("--seed", type=int, default=0, help="seed of every choice: same seed, same files" + D)
     mw.add_argument("--workers", type=int, default=2, help="parallel simulator processes" + D)
@@ -80,7 +86,8 @@ def metaworld(a) -> None:
     from spom.data.metaworld import build_metaworld
 
     _wrote(build_metaworld(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size,
-                           seed=a.seed, workers=a.workers, frames=a.frames))
+                           seed=a.seed, workers=a.workers, frames=a.frames, randomize=a.randomize,
+                           heldout_cameras=a.heldout_cameras))
 
 
 def rt1(a) -> None:

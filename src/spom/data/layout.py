@@ -21,6 +21,9 @@ from spom.data.io import read_json
 from spom.errors import SpomError
 
 SPLITS = ("train", "valid", "test")
+# Out-of-distribution test splits a builder may add (docs/data.md): episodes seen from
+# cameras training never used, of tasks it never saw, or from another robot and simulator.
+OOD_SPLITS = ("test-camera", "test-task", "test-platform")
 
 
 def _episode_sort_key(name: str):
@@ -85,7 +88,7 @@ def read_dataset(root, strict: bool = False) -> Dataset:
     if not root.is_dir():
         raise SpomError(f"{root}: dataset folder not found")
     if (root / "info.json").is_file():
-        layout, info_path, folders = "sp-rt-1", root / "info.json", {s: root / s for s in SPLITS}
+        layout, info_path, folders = "sp-rt-1", root / "info.json", {s: root / s for s in SPLITS + OOD_SPLITS}
     elif (root / "hsr_info.json").is_file():
         layout, info_path, folders = "sp-hsr", root / "hsr_info.json", {"test": root / "hsr_data"}
     else:
@@ -113,7 +116,7 @@ def read_dataset(root, strict: bool = False) -> Dataset:
         splits[split] = eps
     # info.json lists every split's episodes; when a split folder is absent (a dataset holding
     # only test/, say) an entry without a folder may belong to it, so it is not a problem.
-    if all(f.is_dir() for f in folders.values()):
+    if all(folders[s].is_dir() for s in ("test",) + (SPLITS if layout == "sp-rt-1" else ())):
         for name in sorted(set(info) - seen, key=_episode_sort_key):
             problems.append(f"{name}: entry in {info_path.name} has no episode folder")
     if strict and problems:
@@ -202,7 +205,7 @@ class DatasetWriter:
             return
         for line in self._pending.read_text().splitlines():
             split, _, name = line.partition("/")
-            if split not in SPLITS or not _plain_name(name):
+            if split not in SPLITS + OOD_SPLITS or not _plain_name(name):
                 continue
             unfinished = [f".tmp-{name}"] + ([] if name in self.info else [name])
             for d in (self.root / split / n for n in unfinished):
@@ -223,8 +226,8 @@ class DatasetWriter:
               extra: dict | None = None, frames=()) -> None:
         """before/after/frames: RGB uint8 arrays (written as JPEG), image files (copied as is) or
         encoded JPEG/PNG bytes (written as is)."""
-        if split not in SPLITS:
-            raise SpomError(f"unknown split {split!r} (expected one of {', '.join(SPLITS)})")
+        if split not in SPLITS + OOD_SPLITS:
+            raise SpomError(f"unknown split {split!r} (expected one of {', '.join(SPLITS + OOD_SPLITS)})")
         if not _plain_name(name):
             raise SpomError(f"episode name {name!r}: must be a plain folder name")
         clash = sorted({"description", "succeeded"} & set(extra or {}))

@@ -26,6 +26,7 @@ from tqdm import tqdm
 from spom.data.build import previous_build, resumable_build, rng
 from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import FAILURE_MODES, POLICY_FAILURES, Actor, degraded_rollout
+from spom.data.metaworld.scene import LEVELS, camera_effects, draw_scene
 from spom.data.metaworld.sim import CAMERAS, Rollout, TaskEnv, quiet_simulator, require_simulator
 from spom.errors import SpomError
 
@@ -68,6 +69,11 @@ class _Options:
     cameras: tuple  # each episode is seen from one of them (balanced, seeded)
     size: int
     frames: int
+    randomize: str = "none"  # scene.LEVELS
+    heldout_cameras: tuple = ()  # each test episode also seen from one of them: split test-camera
+
+
+HELDOUT_SPLIT = "test-camera"
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,10 @@ class _Plan:
     @property
     def name(self) -> str:
         return f"episode{self.index}"
+
+    def names(self, opts: _Options) -> list[str]:
+        """The episodes this plan writes: itself, and its held-out-camera copy (test only)."""
+        return [self.name] + ([f"{self.name}-heldout"] if self.split == "test" and opts.heldout_cameras else [])
 
 
 def _shuffled(block, seed: int, salt: int, i: int):
@@ -147,7 +157,7 @@ class _EpisodeMaker:
         raise SpomError(f"task {plan.task}: no failed rollout in {attempt} tries "
                         f"(episode {plan.index}); choose other --tasks")
 
-    def make(self, plan: _Plan) -> dict:
+    def make(self, plan: _Plan) -> list[dict]:
         if plan.kind in POLICY_FAILURES:
             seed, mode, run = self._failure(plan)
         else:
@@ -163,14 +173,35 @@ class _EpisodeMaker:
         # (where a stream's alarm rule is chosen) and test (where it is measured).
         video = plan.split in ("valid", "test")
         picks = np.linspace(0, run.steps, self.opts.frames if video else 2).round().astype(int)
-        images = [env.render(run.states[i], plan.camera) for i in picks]
+        images = self._seen(env, [run.states[i] for i in picks], plan.camera, plan.index, 0, extra)
         if video:
             # the first frame at which the instruction is fulfilled; a swapped one never is
             hits = [k for k, i in enumerate(picks) if run.success_at(i)]
             extra["success_frame"] = hits[0] if hits and not swapped else None
-        return {"name": plan.name, "split": plan.split, "instruction": paraphrase(said, words),
-                "label": mode is None, "extra": extra, "before": images[0], "after": images[-1],
-                "frames": images if video else []}
+        episode = {"name": plan.name, "split": plan.split, "instruction": paraphrase(said, words),
+                   "label": mode is None, "extra": extra, "before": images[0], "after": images[-1],
+                   "frames": images if video else []}
+        if len(plan.names(self.opts)) == 1:
+            return [episode]
+        # The same rollout from a camera training never saw (and its own pose and light draws):
+        # a paired measure of viewpoint shift, before and after only.
+        cams = self.opts.heldout_cameras
+        camera = cams[int(rng(self.opts.seed, 7, plan.index).integers(len(cams)))]
+        other = {**extra, "camera": camera, "of_episode": plan.name}
+        other.pop("success_frame", None)
+        before, after = self._seen(env, [run.states[0], run.states[-1]], camera, plan.index, 1, other)
+        return [episode, {**episode, "name": plan.names(self.opts)[1], "split": HELDOUT_SPLIT, "extra": other,
+                          "before": before, "after": after, "frames": []}]
+
+    def _seen(self, env: TaskEnv, states: list, camera: str, index: int, view: int, extra: dict) -> list:
+        """The states rendered from `camera` under the episode's scene draws (view 0: its own
+        camera, 1: the held-out one), recorded in extra["scene"] when randomised."""
+        level = self.opts.randomize
+        scene = draw_scene(level, rng(self.opts.seed, 5, index, view))
+        noise = rng(self.opts.seed, 6, index, view)
+        if level != "none":
+            extra["scene"] = scene.to_dict()
+        return [camera_effects(env.render(s, camera, scene), scene, noise) for s in states]
 
 
 _WORKER: _EpisodeMaker | None = None
@@ -210,7 +241,7 @@ def _worker_run(plans: list[_Plan]) -> list[dict]:
     for p in plans:
         if _STOP.is_set():
             break
-        results.append(_WORKER.make(p))
+        results.extend(_WORKER.make(p))
     return results
 
 
@@ -220,7 +251,7 @@ def _run_here(plans: list[_Plan], opts: _Options, save) -> None:
         with warnings.catch_warnings():
             quiet_simulator()
             for p in plans:
-                save([maker.make(p)])
+                save(maker.make(p))
     finally:
         maker.close()
 
@@ -272,40 +303,59 @@ def _check_int(name: str, value, low: int, high: int | None = None) -> int:
 
 def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str] = "corner",
                     size: int = 224, seed: int = 0, workers: int = 2, frames: int = 16,
-                    progress: bool = True) -> Path:
+                    progress: bool = True, randomize: str = "none", heldout_cameras=()) -> Path:
     """Build SP-MW at `out` (SP-RT-1 layout + card.json) and return `out`.
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
     with the same result as an uninterrupted one; a larger `episodes` extends a finished build.
     Validation and test episodes also get `frames` evenly spaced frames and `success_frame`.
     Several cameras: each episode (before and after alike) is seen from one of them.
+    randomize (none, light, full): per-episode camera pose, light and camera-effect draws
+    (scene.py), recorded in each info.json entry as `scene`. heldout_cameras: every test
+    episode is also written, from one of these cameras (never a training one), before and after
+    only, to the split `test-camera` (name `<episode>-heldout`, field `of_episode`).
     """
     cameras = (camera,) if isinstance(camera, str) else tuple(dict.fromkeys(camera))
     for c in cameras or ("",):
         if c not in CAMERAS:
             raise SpomError(f"unknown Meta-World camera {c!r} (known: {', '.join(CAMERAS)})")
+    heldout = (heldout_cameras,) if isinstance(heldout_cameras, str) else tuple(dict.fromkeys(heldout_cameras))
+    for c in heldout:
+        if c not in CAMERAS:
+            raise SpomError(f"unknown Meta-World camera {c!r} in --heldout-cameras (known: {', '.join(CAMERAS)})")
+        if c in cameras:
+            raise SpomError(f"--heldout-cameras {c}: also a training camera (--camera); a held-out camera is "
+                            "one training never sees")
+    if randomize not in LEVELS:
+        raise SpomError(f"--randomize must be one of {', '.join(LEVELS)} (got {randomize!r})")
     opts = _Options(seed=_check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
                     size=_check_int("size", size, 16, 4096),
-                    frames=_check_int("frames", frames, 2, 1000))
+                    frames=_check_int("frames", frames, 2, 1000), randomize=randomize, heldout_cameras=heldout)
     _check_int("episodes", episodes, 0, _MAX_EPISODES)
     _check_int("workers", workers, 1)
     require_simulator()  # before the output folder is made or any worker started
     out = Path(out)
     build_options = {"recipe": RECIPE_VERSION, "tasks": list(opts.tasks),
                      "camera": cameras[0] if len(cameras) == 1 else list(cameras),
-                     "size": opts.size, "seed": opts.seed, "frames": opts.frames}
+                     "size": opts.size, "seed": opts.seed, "frames": opts.frames,
+                     # recorded where not the default, so builds made before these options still extend
+                     **({"randomize": randomize} if randomize != "none" else {}),
+                     **({"heldout_cameras": list(heldout)} if heldout else {})}
     previous = previous_build(out) or {}
     card = {"name": "SP-MW", "source": "metaworld",
             "build": {"episodes": max(episodes, previous.get("episodes", 0)), **build_options},
             "heldout_tasks": [t for t in DEFAULT_HELDOUT_TASKS if t not in opts.tasks]}
 
-    def options(build: dict | None) -> dict:  # a larger `episodes` extends a build
-        return {k: (build or {}).get(k) for k in build_options}
+    def options(build: dict | None) -> dict:
+        """What must match to continue a build: a larger `episodes` extends it, and held-out
+        copies may be added to one made without them (a demo folder from before they existed)."""
+        keys = [k for k in build_options if k != "heldout_cameras" or previous.get(k)]
+        return {k: (build or {}).get(k) for k in keys}
 
-    with resumable_build(out, card, "holds episodes of another build (different recipe, seed, "
-                         "tasks, camera, size or frames); use another --out folder or the "
-                         "original options", key=options) as writer:
-        todo = [p for p in _plan(opts, episodes) if not writer.has(p.name)]
+    with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
+                         "frames, randomize or held-out cameras); use another --out folder or the original options",
+                         key=options) as writer:
+        todo = [p for p in _plan(opts, episodes) if not all(writer.has(n) for n in p.names(opts))]
         # Episodes of one task travel together, so each worker builds fewer task envs.
         by_task = [[p for p in todo if p.task == t] for t in opts.tasks]
         units = [ps[i:i + _UNIT] for ps in by_task for i in range(0, len(ps), _UNIT)]
@@ -314,9 +364,11 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
 
         def save(results):
             for r in results:
-                writer.write(r["name"], r["split"], r["instruction"], r["before"], r["after"],
-                             r["label"], r["extra"], r["frames"])
-                bar.update()
+                if not writer.has(r["name"]):  # a kill may have left an episode without its held-out copy
+                    writer.write(r["name"], r["split"], r["instruction"], r["before"], r["after"],
+                                 r["label"], r["extra"], r["frames"])
+                if r["split"] != HELDOUT_SPLIT:
+                    bar.update()
 
         with bar:
             if workers == 1 or len(units) <= 1:

@@ -11,6 +11,7 @@ from typing import Callable
 
 import numpy as np
 
+from spom.data.metaworld.scene import Scene, Staged
 from spom.errors import SpomError
 
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
@@ -125,18 +126,20 @@ class TaskEnv:
                 break
         return out
 
-    def render(self, state: np.ndarray, camera: str = "corner") -> np.ndarray:
+    def render(self, state: np.ndarray, camera: str = "corner", scene: Scene | None = None) -> np.ndarray:
+        """The frame of `state` from `camera`, moved and lit as `scene` says (scene.py)."""
         import mujoco
 
         raw = self.raw
         cam = raw.model.camera(camera).id
         raw.mujoco_renderer.camera_id = cam
-        mujoco.mj_setState(raw.model, raw.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-        mujoco.mj_forward(raw.model, raw.data)
-        for site in raw._target_site_config:  # as step() does: goal markers sit at the targets
-            raw._set_pos_site(*site)
-        self.viewer.make_context_current()  # one GL context per env, several per process
-        img = raw.render()
+        with Staged(raw.model, cam, scene or Scene("none")):
+            mujoco.mj_setState(raw.model, raw.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+            mujoco.mj_forward(raw.model, raw.data)
+            for site in raw._target_site_config:  # as step() does: goal markers sit at the targets
+                raw._set_pos_site(*site)
+            self.viewer.make_context_current()  # one GL context per env, several per process
+            img = raw.render()
         # The corner cameras' up axis points down: their images come out rotated by 180° (a
         # vertical flip alone would leave them mirrored).
         upside_down = raw.data.cam_xmat[cam][7] < 0
