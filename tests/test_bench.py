@@ -6,6 +6,7 @@ and the paired statistics hold what they promise."""
 import csv
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -231,5 +232,6 @@ def test_uniter_rows_run_where_they_fit_and_say_why_not_where_they_do_not(bench,
     cell = json.loads((tmp_path / "o" / r["UNITER tiny"]["cells"][0]).read_text())
     assert cell["extra"]["decoder_weights"] == "trained from scratch" and cell["extra"]["projected_train_s"] < 60
     slow = r["UNITER base"]
-    assert slow["status"] == "not run" and "would train about" in slow["reason"] and "--max-cell-minutes 1" in slow["reason"]
-    assert "UNITER base: not run: would train about" in out
+    assert slow["status"] == "not run" and "--max-cell-minutes 1" in slow["reason"]
+    assert re.search(r"would train (at least|about) \d", slow["reason"])  # a lower bound where one small step says enough
+    assert f"UNITER base: not run: {slow['reason']}" in out

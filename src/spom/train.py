@@ -160,17 +160,21 @@ def make_model(decoder: DecoderConfig, table: FeatureTable, pool: BackbonePool |
 
 def projected_seconds(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
                       pool: BackbonePool | None = None, device="cpu", precision: str = "fp32",
-                      probe: int = 4) -> tuple[float, float]:
-    """(seconds one seed's training would take, seconds one timed step of `probe` samples took):
-    one warm-up step, one timed, scaled per sample to cfg.epochs epochs of the training split
-    plus validation (a forward pass, a third of a step). Small probes use the hardware worse
-    than a full batch, so this errs long."""
+                      limit_s: float | None = None) -> tuple[float, float, bool]:
+    """(seconds one seed's training would take, seconds of one full batch's step, whether that
+    is only a lower bound): training steps are timed after a warm-up and multiplied by the
+    batches of cfg.epochs epochs of training plus validation (a forward pass, a third of a step).
+    A step of 4 samples comes first: no full batch is faster, so where it alone projects beyond
+    limit_s that lower bound is the answer (a model too large to train here costs seconds to
+    turn down, not a full batch). Otherwise the faster of two full-batch steps. The model and its
+    optimiser are the probe's own: the run starts from scratch."""
     device = resolve_device(device)
     model = make_model(decoder, train, pool).to(device).train()
     opt = make_optimizer(model, cfg)
-    idx = torch.arange(min(probe, len(train)))
-    step_s = 0.0
-    for _ in range(2):
+    batches = math.ceil(len(train) / cfg.batch_size) + math.ceil(len(valid) / cfg.batch_size) / 3
+
+    def step(n: int) -> float:
+        idx = torch.arange(min(n, len(train)))
         started = time.perf_counter()
         with autocast(device, precision):
             loss = F.cross_entropy(model(*on_device(train.batch(idx), device)).float(), train.labels[idx].to(device))
@@ -179,9 +183,14 @@ def projected_seconds(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTa
         opt.step()
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        step_s = time.perf_counter() - started
-    per_sample = step_s / len(idx)
-    return per_sample * cfg.epochs * (len(train) + len(valid) / 3), step_s
+        return time.perf_counter() - started
+
+    step(4)  # warm-up: first-call allocations and kernel choices
+    small = step(4)
+    if limit_s is not None and cfg.epochs * batches * small > limit_s:
+        return cfg.epochs * batches * small, small, True
+    full = min(step(cfg.batch_size), step(cfg.batch_size))
+    return cfg.epochs * batches * full, full, False
 
 
 def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generator, candidates) -> list:

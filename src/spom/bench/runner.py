@@ -138,12 +138,13 @@ def run_model(bench: Bench, preset, row: Row, seed: int) -> dict:
                                  preset.train.epochs, 1))
     tables, pool = _tables(bench, preset)
     cfg = dataclasses.replace(preset.train, seed=seed)
-    projected, step_s = projected_seconds(preset.decoder, cfg, tables["train"], tables["valid"], pool, pool.device,
-                                          bench.precision)
-    if bench.max_cell_minutes and projected > 60 * bench.max_cell_minutes:
-        raise NotRun(f"would train about {_duration(projected)} a seed on {pool.device} (a step of 4 episodes took "
-                     f"{step_s:.2f} s), over --max-cell-minutes {bench.max_cell_minutes:g}; run it on a GPU or raise "
-                     "the limit")
+    limit = 60 * bench.max_cell_minutes or None
+    projected, step_s, at_least = projected_seconds(preset.decoder, cfg, tables["train"], tables["valid"], pool,
+                                                    pool.device, bench.precision, limit)
+    if limit and projected > limit:
+        raise NotRun(f"would train {'at least' if at_least else 'about'} {_duration(projected)} a seed on "
+                     f"{pool.device} (a step of {4 if at_least else cfg.batch_size} episodes took {step_s:.1f} s), "
+                     f"over --max-cell-minutes {bench.max_cell_minutes:g}; run it on a GPU or raise the limit")
     ((_, model, hist),) = trained(preset.decoder, preset.train, tables["train"], tables["valid"],
                                   [e.task for e in ds.split("train")], [seed], parallel=False, device=pool.device,
                                   desc=f"{row.name} seed {seed}", pool=pool, precision=bench.precision,
