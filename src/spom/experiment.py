@@ -173,11 +173,9 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                     entry["test_instruction_sensitivity"] = {k: mean_std([x[k] for x in sens])
                                                              for k in ("mean_drop", "flip_rate")}
                 entry["selected_test"] = best["test"]
-            if ood:
-                entry["held_out"] = {s: {k: mean_std([r["held_out"][s][k] for r in runs])
-                                         for k in ("accuracy", "auroc", "ece") if None not in
-                                         [r["held_out"][s][k] for r in runs]} | {"n": len(ds.split(s))} for s in ood}
                 save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
+            if ood:
+                entry["held_out"] = {s: held_out_summary([r["held_out"][s] for r in runs]) for s in ood}
             summary["models"][variant] = entry
     finally:
         epochs.close()
@@ -203,6 +201,15 @@ def held_out_scores(model, table, episodes, temperature: float, precision: str) 
     r = episode_report(episodes, probs, THRESHOLD)
     return {"n": r["n"], "accuracy": r["accuracy"], "auroc": r["auroc"], "ece": r["ece"],
             **({"per_camera": {k: v["accuracy"] for k, v in r["per_camera"].items()}} if "per_camera" in r else {})}
+
+
+def held_out_summary(scores: list[dict]) -> dict:
+    """Mean ± std over seeds of a held-out split's figures (AUROC left out where one class only)."""
+    out = {"n": scores[0]["n"]}
+    for k in ("accuracy", "auroc", "ece"):
+        if None not in (values := [x[k] for x in scores]):
+            out[k] = mean_std(values)
+    return out
 
 
 def validation_scores(model, table, temperature: float, precision: str) -> dict:
