@@ -143,6 +143,8 @@ def test_spom_train_from_uniter_weights_says_so_and_the_checkpoint_stands_alone(
     weights.unlink()  # the checkpoint holds the weights: the init file is not read again
     pred = spom.load(tmp_path / "run")
     assert pred.preset.decoder.variant == "single_stream"
+    card = (tmp_path / "run/checkpoint/README.md").read_text()
+    assert "the UNITER-style single-stream baseline" in card and "decoder weights: 2 BERT-layout encoder layers" in card
     eps = read_dataset(data).split("test")
     probs = pred.predict_episodes(eps, progress=False)
     assert probs.shape == (6,) and ((0 <= probs) & (probs <= 1)).all()

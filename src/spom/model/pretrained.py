@@ -34,6 +34,7 @@ from spom.version import __version__
 FORMAT = "spom-checkpoint"
 FORMAT_VERSION = 2  # 2: the token layout is stored; 1: only the shapes
 READABLE = (1, 2)
+DEFAULT_DESCRIPTION = "Contrastive λ-Repformer (Goko, Kambara et al., CoRL 2024)"  # checkpoints that say none
 _REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
 
@@ -42,6 +43,7 @@ class PretrainedModel(nn.Module):
     `config` holds what the checkpoint recorded (preset, calibration, metrics, ...)."""
 
     config_class: type  # the decoder config dataclass, set by the subclass
+    description = DEFAULT_DESCRIPTION  # what the model is, in words (the model card)
     config: dict = {}
     checkpoint: str | None = None  # the folder it was loaded from: it named the backbones, not the user
 
@@ -51,7 +53,7 @@ class PretrainedModel(nn.Module):
         folder = Path(folder)
         rep = RepresentationConfig(**preset["representation"])
         config = {"format": FORMAT, "format_version": FORMAT_VERSION, "spom_version": __version__,
-                  "preset": preset, "layout": self.layout.to_dict(),
+                  "model": self.description, "preset": preset, "layout": self.layout.to_dict(),
                   "representations": rep.used(self.layout.fine_tuned), **meta}
         text = json_text(config, folder / "config.json")
         # on the CPU: a checkpoint loads on any device; as bytes, so a full disk is an OSError
@@ -141,7 +143,7 @@ class PretrainedModel(nn.Module):
             return push_folder(folder, repo_id, private, token)
 
 
-_WRITTEN = ("format", "format_version", "spom_version", "preset", "layout", "representations")
+_WRITTEN = ("format", "format_version", "spom_version", "model", "preset", "layout", "representations")
 
 
 def _first_line(e: Exception) -> str:
@@ -312,8 +314,8 @@ def model_card(config: dict) -> str:
              "tags:", "- robotics", "- success-detection", "- lambda-repformer", "---", "",
              f"# spom success detector ({config['preset']['name']})", "",
              "Predicts P(success) of a robot manipulation from an instruction and an image before "
-             "and after it: Contrastive λ-Repformer (Goko, Kambara et al., CoRL 2024), trained with "
-             f"spom {config.get('spom_version')}.", "",
+             f"and after it: {config.get('model', DEFAULT_DESCRIPTION)}, trained with spom {config.get('spom_version')}"
+             + (f"; decoder weights: {metrics['decoder_weights']}" if "decoder_weights" in metrics else "") + ".", "",
              "```python", "import spom", "", 'model = spom.load("<this repo id or folder>")',
              'p = model.predict("open the drawer", "before.jpg", "after.jpg")', "```", "",
              "## Representations", "", "| slot | sources |", "|---|---|"]

@@ -27,10 +27,16 @@ import torch
 import torch.nn as nn
 
 from spom.errors import require
-from spom.model.pretrained import PretrainedModel
+from spom.model.pretrained import DEFAULT_DESCRIPTION, PretrainedModel
 from spom.representation.layout import TokenLayout, pixel_key, slot_tensor
 
 VARIANTS = ("contrastive", "after_only", "instruction_only", "single_stream")
+DESCRIBED = {  # what each variant is, in words (model cards)
+    "contrastive": DEFAULT_DESCRIPTION,
+    "after_only": "a sanity model reading the instruction and the after image only",
+    "instruction_only": "a sanity model reading the instruction only",
+    "single_stream": "the UNITER-style single-stream baseline (Chen et al., ECCV 2020)",
+}
 ATTENTIONS = ("cross", "self")
 
 
@@ -227,6 +233,10 @@ class LambdaRepformer(PretrainedModel):
             raise ValueError(f"fine-tuned backbone(s) {missing} not given")
         self.backbones = {n: backbones[n] for n in layout.fine_tuned}
         self.nets = nn.ModuleDict({_key(n): bb.net for n, bb in self.backbones.items()})
+
+    @property
+    def description(self) -> str:
+        return DESCRIBED[self.cfg.variant]
 
     @property
     def device(self) -> torch.device:
