@@ -148,6 +148,22 @@ def make_optimizer(model: LambdaRepformer, cfg: TrainConfig):
     return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
+def grad_scaler(device: torch.device, precision: str) -> torch.amp.GradScaler:
+    # fp16 gradients underflow without loss scaling; bf16 and fp32 need none.
+    return torch.amp.GradScaler(device.type, enabled=precision == "fp16")
+
+
+def optimiser_step(model, opt, scaler, loss, group=None) -> None:
+    """One update from `loss`: gradients (scaled for fp16), summed over the processes of a
+    torchrun group, then the optimiser's step. Training and the cost probe take the same one."""
+    opt.zero_grad()
+    scaler.scale(loss).backward()
+    if group is not None:
+        sum_gradients(model)
+    scaler.step(opt)
+    scaler.update()
+
+
 def make_model(decoder: DecoderConfig, table: FeatureTable, pool: BackbonePool | None = None) -> LambdaRepformer:
     """A fresh model for the table's layout; its fine-tuned backbones are fresh copies of the
     pool's (each seed starts from the pretrained weights)."""
@@ -170,7 +186,7 @@ def projected_seconds(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTa
     optimiser are the probe's own: the run starts from scratch."""
     device = resolve_device(device)
     model = make_model(decoder, train, pool).to(device).train()
-    opt = make_optimizer(model, cfg)
+    opt, scaler = make_optimizer(model, cfg), grad_scaler(device, precision)
     batches = math.ceil(len(train) / cfg.batch_size) + math.ceil(len(valid) / cfg.batch_size) / 3
 
     def step(n: int) -> float:
@@ -178,9 +194,7 @@ def projected_seconds(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTa
         started = time.perf_counter()
         with autocast(device, precision):
             loss = F.cross_entropy(model(*on_device(train.batch(idx), device)).float(), train.labels[idx].to(device))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        optimiser_step(model, opt, scaler, loss)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         return time.perf_counter() - started
@@ -230,8 +244,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     if group is not None:
         whole_batch_norm(model)
     opt = make_optimizer(model, cfg)
-    # fp16 gradients underflow without loss scaling; bf16 and fp32 need none.
-    scaler = torch.amp.GradScaler(device.type, enabled=precision == "fp16")
+    scaler = grad_scaler(device, precision)
     y = train.labels
     n_pos = float(y.sum())
     n_neg = float(len(y)) - n_pos
@@ -262,12 +275,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
                     whole, mine = target[0].to(device), target[1]
                     loss = F.cross_entropy(logits.float(), whole[mine], weight=weights, reduction="sum") \
                         / weights[whole].sum()
-            opt.zero_grad()
-            scaler.scale(loss).backward()
-            if group is not None:
-                sum_gradients(model)
-            scaler.step(opt)
-            scaler.update()
+            optimiser_step(model, opt, scaler, loss, group)
             total += loss.item() * (len(idx) if group is None else len(target[0]))
         if group is not None:
             total = total_over_processes(total, device)

@@ -14,6 +14,7 @@ from spom.bench.stats import paired
 from spom.bench.tables import Table
 from spom.errors import SpomError
 from spom.metrics import format_mean_std, mean_std
+from spom.model.repformer import FROM_SCRATCH
 
 
 def _ms(values):
@@ -96,7 +97,7 @@ def markdown(summary: dict) -> str:
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(c.replace("|", "\\|") for c in _cells(r)) + " |" for r in summary["rows"]]
     ran = [r for r in summary["rows"] if r["status"] == "ok"]
-    pretrained = [r for r in ran if r.get("decoder_weights", "trained from scratch") != "trained from scratch"]
+    pretrained = [r for r in ran if r.get("decoder_weights", FROM_SCRATCH) != FROM_SCRATCH]
     if any("decoder_weights" in r for r in ran):
         lines += ["", "Model rows' decoders were trained from scratch on the frozen features"
                   + (", except: " + "; ".join(f"{r['name']}: {r['decoder_weights']}" for r in pretrained)

@@ -116,7 +116,7 @@ def read_dataset(root, strict: bool = False) -> Dataset:
         splits[split] = eps
     # info.json lists every split's episodes; when a split folder is absent (a dataset holding
     # only test/, say) an entry without a folder may belong to it, so it is not a problem.
-    if all(folders[s].is_dir() for s in ("test",) + (SPLITS if layout == "sp-rt-1" else ())):
+    if all(folders[s].is_dir() for s in (SPLITS if layout == "sp-rt-1" else ("test",))):
         for name in sorted(set(info) - seen, key=_episode_sort_key):
             problems.append(f"{name}: entry in {info_path.name} has no episode folder")
     if strict and problems:

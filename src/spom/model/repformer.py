@@ -31,6 +31,7 @@ from spom.model.pretrained import DEFAULT_DESCRIPTION, PretrainedModel
 from spom.representation.layout import TokenLayout, pixel_key, slot_tensor
 
 VARIANTS = ("contrastive", "after_only", "instruction_only", "single_stream")
+FROM_SCRATCH = "trained from scratch"  # a decoder's weights when none were loaded
 DESCRIBED = {  # what each variant is, in words (model cards)
     "contrastive": DEFAULT_DESCRIPTION,
     "after_only": "a sanity model reading the instruction and the after image only",
@@ -209,7 +210,7 @@ def _attend(stage: nn.Module, src, tgt, src_pad=None, tgt_pad=None, memory=None)
 
 class LambdaRepformer(PretrainedModel):
     config_class = DecoderConfig
-    decoder_weights = "trained from scratch"  # or what model/bert_weights.py loaded (train.make_model)
+    decoder_weights = FROM_SCRATCH  # or what model/bert_weights.py loaded (train.make_model)
 
     def __init__(self, cfg: DecoderConfig, layout: TokenLayout, backbones: dict | None = None):
         """backbones: name → TrainableImageBackbone for each of layout.fine_tuned."""
