@@ -9,7 +9,7 @@ field-of-view factor, around the episode's named camera. Light: each light's dif
 ambient intensity scaled, its direction tilted. Image: rendered, then shrunk by a factor and
 scaled back (a lower-resolution sensor), Gaussian blur, sensor noise, and JPEG compression at
 a drawn quality. What the renderer fixes when its GL context is made (shadow-map size,
-multisampling) cannot change per episode; the build's renderer setting is recorded instead.
+multisampling) cannot change per episode: every build renders with sim.py's fast setting.
 """
 
 from __future__ import annotations
