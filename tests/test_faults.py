@@ -575,8 +575,8 @@ def test_off_linux_a_thread_ends_the_worker_with_its_parent(tmp_path):
 
     worker = ("import os, sys, time\n"
               "sys.platform = 'darwin'  # no prctl: the watching thread\n"
-              "from spom.data.metaworld.builder import _end_with\n"
-              "_end_with(os.getppid())\n"
+              "from spom.data.workers import end_with\n"
+              "end_with(os.getppid())\n"
               "time.sleep(60)\n")
     parent = ("import subprocess, sys, time\n"
               f"child = subprocess.Popen([sys.executable, '-c', {worker!r}])\n"

@@ -27,6 +27,22 @@ def rng(*key: int) -> np.random.Generator:
     return np.random.default_rng(list(key))
 
 
+def shuffled(block, seed: int, salt: int, i: int):
+    """Item i of `block` repeated, each repetition in its own seeded order: a plan balanced
+    within every block that a longer build extends."""
+    order = rng(seed, salt, i // len(block)).permutation(len(block))
+    return block[order[i % len(block)]]
+
+
+def check_int(name: str, value, low: int, high: int | None = None) -> int:
+    """`value` if an integer in [low, high], else SpomError naming the option --name."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < low or \
+            (high is not None and value > high):
+        bound = f"between {low} and {high}" if high is not None else f"at least {low}"
+        raise SpomError(f"--{name} must be an integer {bound} (got {value!r})")
+    return value
+
+
 def previous_build(out: Path) -> dict | None:
     """The build options card.json at `out` records, or None (no card, or not a card)."""
     try:

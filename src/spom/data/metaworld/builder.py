@@ -1,5 +1,5 @@
-"""The SP-MW build: which episodes (the plan), how each is made (rollouts with their labels,
-rendered), and the worker processes that make them in parallel.
+"""The SP-MW build: which episodes (the plan) and how each is made (rollouts with their labels,
+rendered); spom.data.workers runs them in parallel.
 
 Each episode is a pure function of (seed, episode index, options): its rollout seed, task, kind
 and split are derived from them, so parallel workers and resumed builds give the same bytes.
@@ -7,27 +7,19 @@ and split are derived from them, so parallel workers and resumed builds give the
 
 from __future__ import annotations
 
-import ctypes
-import multiprocessing
-import os
-import signal
-import sys
-import threading
-import time
-import warnings
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from spom.data.build import previous_build, resumable_build, rng
+from spom.data.build import check_int, previous_build, resumable_build, rng, shuffled
 from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import FAILURE_MODES, POLICY_FAILURES, Actor, degraded_rollout
 from spom.data.metaworld.scene import LEVELS, camera_effects, draw_scene
 from spom.data.metaworld.sim import CAMERAS, Rollout, TaskEnv, quiet_simulator, require_simulator
+from spom.data.workers import make_episodes
 from spom.errors import SpomError
 
 # Experts that succeed reliably (≥ 18/20 seeds, success flag stable once reached; checked with
@@ -93,12 +85,6 @@ class _Plan:
         return [self.name] + ([f"{self.name}-heldout"] if self.split == "test" and opts.heldout_cameras else [])
 
 
-def _shuffled(block, seed: int, salt: int, i: int):
-    """Item i of `block` repeated, each repetition in its own seeded order."""
-    order = rng(seed, salt, i // len(block)).permutation(len(block))
-    return block[order[i % len(block)]]
-
-
 def _plan(opts: _Options, episodes: int) -> list[_Plan]:
     """Task, kind, split and camera of every episode. Each depends only on the seed and the
     episodes before it, so a longer build extends a shorter one; tasks, the mix and the cameras
@@ -106,12 +92,12 @@ def _plan(opts: _Options, episodes: int) -> list[_Plan]:
     every failure mode, so test accuracy per mode is not left to chance)."""
     plans, seen = [], {}
     for i in range(episodes):
-        kind = _shuffled(_KIND_BLOCK, opts.seed, 2, i)
+        kind = shuffled(_KIND_BLOCK, opts.seed, 2, i)
         j = seen[kind] = seen.get(kind, -1) + 1  # how many of this kind came before
         salt = 3 + 10 * (["success", *FAILURE_MODES].index(kind))
-        plans.append(_Plan(i, _shuffled(opts.tasks, opts.seed, 1, i), kind,
-                           _shuffled(_SPLIT_BLOCK, opts.seed, salt, j),
-                           _shuffled(opts.cameras, opts.seed, 4, i)))
+        plans.append(_Plan(i, shuffled(opts.tasks, opts.seed, 1, i), kind,
+                           shuffled(_SPLIT_BLOCK, opts.seed, salt, j),
+                           shuffled(opts.cameras, opts.seed, 4, i)))
     return plans
 
 
@@ -204,77 +190,6 @@ class _EpisodeMaker:
         return [camera_effects(env.render(s, camera, scene), scene, noise) for s in states]
 
 
-_WORKER: _EpisodeMaker | None = None
-_STOP = None  # set by the parent when the build is interrupted
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _worker_init(opts: _Options, stop, parent: int) -> None:
-    global _WORKER, _STOP
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    _end_with(parent)
-    quiet_simulator()
-    _WORKER, _STOP = _EpisodeMaker(opts), stop
-
-
-def _end_with(parent: int) -> None:
-    """This worker ends when the build process does, even killed (SIGKILL runs no clean-up, and
-    an orphaned worker would hold its simulators forever): Linux sends it SIGTERM then; elsewhere
-    a thread watches for the parent to change."""
-    try:
-        watched = sys.platform.startswith("linux") and ctypes.CDLL(None).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM) == 0
-    except (OSError, AttributeError):
-        watched = False
-    if os.getppid() != parent:  # gone already, before that took effect
-        os._exit(1)
-    if not watched:
-        def watch():
-            while os.getppid() == parent:
-                time.sleep(1.0)
-            os._exit(1)
-
-        threading.Thread(target=watch, name="spom-parent-watch", daemon=True).start()
-
-
-def _worker_run(plans: list[_Plan]) -> list[dict]:
-    results = []
-    for p in plans:
-        if _STOP.is_set():
-            break
-        results.extend(_WORKER.make(p))
-    return results
-
-
-def _run_here(plans: list[_Plan], opts: _Options, save) -> None:
-    maker = _EpisodeMaker(opts)
-    try:
-        with warnings.catch_warnings():
-            quiet_simulator()
-            for p in plans:
-                save(maker.make(p))
-    finally:
-        maker.close()
-
-
-def _run_parallel(units: list, opts: _Options, workers: int, save) -> None:
-    # spawn: workers inherit no GL context or simulator state from this process. A process
-    # pool (unlike multiprocessing.Pool) reports a worker that died instead of waiting forever.
-    context = multiprocessing.get_context("spawn")
-    stop = context.Event()
-    with ProcessPoolExecutor(workers, context, _worker_init, (opts, stop, os.getpid())) as pool:
-        futures = [pool.submit(_worker_run, unit) for unit in units]
-        try:
-            for done in as_completed(futures):
-                save(done.result())
-        except BrokenProcessPool as e:
-            raise SpomError("a Meta-World worker process died; when calling build_metaworld "
-                            "from a script, put the call under `if __name__ == '__main__':`") from e
-        except BaseException:  # e.g. Ctrl-C: workers stop after their current episode
-            stop.set()
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-
-
 def _check_tasks(tasks) -> tuple:
     if tasks is None:
         return tuple(DEFAULT_TASKS)
@@ -291,14 +206,6 @@ def _check_tasks(tasks) -> tuple:
     if not names:
         raise SpomError("no Meta-World tasks given")
     return tuple(names)
-
-
-def _check_int(name: str, value, low: int, high: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low or \
-            (high is not None and value > high):
-        bound = f"between {low} and {high}" if high is not None else f"at least {low}"
-        raise SpomError(f"--{name} must be an integer {bound} (got {value!r})")
-    return value
 
 
 def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str] = "corner",
@@ -328,11 +235,11 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
                             "one training never sees")
     if randomize not in LEVELS:
         raise SpomError(f"--randomize must be one of {', '.join(LEVELS)} (got {randomize!r})")
-    opts = _Options(seed=_check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
-                    size=_check_int("size", size, 16, 4096),
-                    frames=_check_int("frames", frames, 2, 1000), randomize=randomize, heldout_cameras=heldout)
-    _check_int("episodes", episodes, 0, _MAX_EPISODES)
-    _check_int("workers", workers, 1)
+    opts = _Options(seed=check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
+                    size=check_int("size", size, 16, 4096),
+                    frames=check_int("frames", frames, 2, 1000), randomize=randomize, heldout_cameras=heldout)
+    check_int("episodes", episodes, 0, _MAX_EPISODES)
+    check_int("workers", workers, 1)
     require_simulator()  # before the output folder is made or any worker started
     out = Path(out)
     build_options = {"recipe": RECIPE_VERSION, "tasks": list(opts.tasks),
@@ -371,8 +278,5 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
                     bar.update()
 
         with bar:
-            if workers == 1 or len(units) <= 1:
-                _run_here(todo, opts, save)
-            else:
-                _run_parallel(units, opts, min(workers, len(units)), save)
+            make_episodes(units, partial(_EpisodeMaker, opts), quiet_simulator, workers, save, "Meta-World")
     return out
