@@ -11,6 +11,7 @@ touched.
 from __future__ import annotations
 
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -25,6 +26,50 @@ from spom.errors import SpomError
 def rng(*key: int) -> np.random.Generator:
     """The generator of one choice, e.g. rng(seed, 2, episode): independent of every other."""
     return np.random.default_rng(list(key))
+
+
+# The mix every simulator builder plans, as a block of 30 episodes shuffled per block: 1/3
+# negatives, 40% of them instruction swaps; the policy failures are each builder's own.
+FAILURE_MODES = ("instruction_swap", "early_stop", "noisy_policy", "wrong_target")
+KIND_BLOCK = (["success"] * 20 + ["instruction_swap"] * 4
+              + ["early_stop"] * 2 + ["noisy_policy"] * 2 + ["wrong_target"] * 2)
+SPLIT_BLOCK = ["train"] * 14 + ["valid"] * 3 + ["test"] * 3  # 70/15/15 per 20 episodes
+MAX_EPISODES = 1_000_000
+_MAX_ATTEMPTS = 100
+
+
+def rollout_seed(seed: int, index: int, attempt: int) -> int:
+    """The simulator seed of an episode's attempt: distinct for every (index, attempt) of a
+    build, so no two episodes (in any splits) share a scene."""
+    return (seed * MAX_EPISODES + index) * _MAX_ATTEMPTS + attempt
+
+
+@dataclass(frozen=True)
+class Plan:
+    index: int
+    task: str
+    kind: str  # "success" or a failure mode
+    split: str
+    camera: str
+
+    @property
+    def name(self) -> str:
+        return f"episode{self.index}"
+
+
+def plan_episodes(seed: int, episodes: int, tasks, cameras) -> list[Plan]:
+    """Task, kind, split and camera of every episode. Each depends only on the seed and the
+    episodes before it, so a longer build extends a shorter one; tasks, the mix and the cameras
+    are balanced within every block, and splits within every kind (each split gets its share of
+    every failure mode, so test accuracy per mode is not left to chance)."""
+    plans, seen = [], {}
+    for i in range(episodes):
+        kind = shuffled(KIND_BLOCK, seed, 2, i)
+        j = seen[kind] = seen.get(kind, -1) + 1  # how many of this kind came before
+        salt = 3 + 10 * (["success", *FAILURE_MODES].index(kind))
+        plans.append(Plan(i, shuffled(tasks, seed, 1, i), kind, shuffled(SPLIT_BLOCK, seed, salt, j),
+                          shuffled(cameras, seed, 4, i)))
+    return plans
 
 
 def shuffled(block, seed: int, salt: int, i: int):

@@ -13,9 +13,9 @@ Modules: `sim` (the simulator: rollouts, rendering), `failures` (the failure mod
 (the plan, the workers, build_metaworld).
 """
 
-from spom.data.metaworld.builder import (DEFAULT_HELDOUT_TASKS, DEFAULT_TASKS, RECIPE_VERSION,
-                                         build_metaworld, rollout_seed)
-from spom.data.metaworld.failures import FAILURE_MODES, POLICY_FAILURES, Actor
+from spom.data.build import FAILURE_MODES, rollout_seed
+from spom.data.metaworld.builder import DEFAULT_HELDOUT_TASKS, DEFAULT_TASKS, RECIPE_VERSION, build_metaworld
+from spom.data.metaworld.failures import POLICY_FAILURES, Actor
 from spom.data.metaworld.sim import CAMERAS, Rollout, TaskEnv
 
 __all__ = ["build_metaworld", "DEFAULT_TASKS", "DEFAULT_HELDOUT_TASKS", "CAMERAS", "FAILURE_MODES",

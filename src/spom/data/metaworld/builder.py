@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from spom.data.build import check_int, previous_build, resumable_build, rng, shuffled
+from spom.data.build import (MAX_EPISODES, Plan, check_int, plan_episodes, previous_build, resumable_build,
+                             rng, rollout_seed)
 from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
-from spom.data.metaworld.failures import FAILURE_MODES, POLICY_FAILURES, Actor, degraded_rollout
+from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
 from spom.data.metaworld.scene import LEVELS, camera_effects, draw_scene
 from spom.data.metaworld.sim import CAMERAS, Rollout, TaskEnv, quiet_simulator, require_simulator
 from spom.data.workers import make_episodes
@@ -35,23 +36,10 @@ DEFAULT_TASKS = [
 # Reliable tasks kept out of the default build, for zero-shot evaluation on unseen tasks.
 DEFAULT_HELDOUT_TASKS = ["button-press", "sweep", "pick-out-of-hole"]
 
-# The mix, as a block of 30 episodes shuffled per block: 1/3 negatives, 40% of them swaps.
-_KIND_BLOCK = (["success"] * 20 + ["instruction_swap"] * 4
-               + ["early_stop"] * 2 + ["noisy_policy"] * 2 + ["wrong_target"] * 2)
-_SPLIT_BLOCK = ["train"] * 14 + ["valid"] * 3 + ["test"] * 3  # 70/15/15 per 20 episodes
-
 RECIPE_VERSION = 2  # bumped when the same options would plan different episodes (2: stratified splits)
 TRIES_PER_MODE = 4  # seeds a policy failure mode gets before the next mode is tried
 SUCCESS_TRIES = 10  # seeds the expert gets to succeed
-_MAX_EPISODES = 1_000_000
-_MAX_ATTEMPTS = 100
 _UNIT = 8  # episodes of one task sent to a worker at a time (fewer envs per worker)
-
-
-def rollout_seed(seed: int, index: int, attempt: int) -> int:
-    """The simulator seed of an episode's attempt: distinct for every (index, attempt) of a
-    build, so no two episodes (in any splits) share a scene."""
-    return (seed * _MAX_EPISODES + index) * _MAX_ATTEMPTS + attempt
 
 
 @dataclass(frozen=True)
@@ -68,37 +56,13 @@ class _Options:
 HELDOUT_SPLIT = "test-camera"
 
 
-@dataclass(frozen=True)
-class _Plan:
-    index: int
-    task: str
-    kind: str  # "success" or a failure mode
-    split: str
-    camera: str
-
-    @property
-    def name(self) -> str:
-        return f"episode{self.index}"
-
-    def names(self, opts: _Options) -> list[str]:
-        """The episodes this plan writes: itself, and its held-out-camera copy (test only)."""
-        return [self.name] + ([f"{self.name}-heldout"] if self.split == "test" and opts.heldout_cameras else [])
+def _names(plan: Plan, opts: _Options) -> list[str]:
+    """The episodes a plan writes: itself, and its held-out-camera copy (test only)."""
+    return [plan.name] + ([f"{plan.name}-heldout"] if plan.split == "test" and opts.heldout_cameras else [])
 
 
-def _plan(opts: _Options, episodes: int) -> list[_Plan]:
-    """Task, kind, split and camera of every episode. Each depends only on the seed and the
-    episodes before it, so a longer build extends a shorter one; tasks, the mix and the cameras
-    are balanced within every block, and splits within every kind (each split gets its share of
-    every failure mode, so test accuracy per mode is not left to chance)."""
-    plans, seen = [], {}
-    for i in range(episodes):
-        kind = shuffled(_KIND_BLOCK, opts.seed, 2, i)
-        j = seen[kind] = seen.get(kind, -1) + 1  # how many of this kind came before
-        salt = 3 + 10 * (["success", *FAILURE_MODES].index(kind))
-        plans.append(_Plan(i, shuffled(opts.tasks, opts.seed, 1, i), kind,
-                           shuffled(_SPLIT_BLOCK, opts.seed, salt, j),
-                           shuffled(opts.cameras, opts.seed, 4, i)))
-    return plans
+def _plan(opts: _Options, episodes: int) -> list[Plan]:
+    return plan_episodes(opts.seed, episodes, opts.tasks, opts.cameras)
 
 
 class _EpisodeMaker:
@@ -118,7 +82,7 @@ class _EpisodeMaker:
             env.close()
         self.envs.clear()
 
-    def _success(self, plan: _Plan) -> tuple[int, Rollout]:
+    def _success(self, plan: Plan) -> tuple[int, Rollout]:
         env = self.env(plan.task)
         for attempt in range(SUCCESS_TRIES):
             seed = rollout_seed(self.opts.seed, plan.index, attempt)
@@ -128,7 +92,7 @@ class _EpisodeMaker:
         raise SpomError(f"task {plan.task}: the scripted expert did not succeed in "
                         f"{SUCCESS_TRIES} tries (episode {plan.index}); choose other --tasks")
 
-    def _failure(self, plan: _Plan) -> tuple[int, str, Rollout]:
+    def _failure(self, plan: Plan) -> tuple[int, str, Rollout]:
         """A rollout Meta-World says failed: the planned mode first, then the others."""
         env = self.env(plan.task)
         modes = [plan.kind] + [m for m in POLICY_FAILURES if m != plan.kind]
@@ -143,7 +107,7 @@ class _EpisodeMaker:
         raise SpomError(f"task {plan.task}: no failed rollout in {attempt} tries "
                         f"(episode {plan.index}); choose other --tasks")
 
-    def make(self, plan: _Plan) -> list[dict]:
+    def make(self, plan: Plan) -> list[dict]:
         if plan.kind in POLICY_FAILURES:
             seed, mode, run = self._failure(plan)
         else:
@@ -167,7 +131,7 @@ class _EpisodeMaker:
         episode = {"name": plan.name, "split": plan.split, "instruction": paraphrase(said, words),
                    "label": mode is None, "extra": extra, "before": images[0], "after": images[-1],
                    "frames": images if video else []}
-        if len(plan.names(self.opts)) == 1:
+        if len(_names(plan, self.opts)) == 1:
             return [episode]
         # The same rollout from a camera training never saw (and its own pose and light draws):
         # a paired measure of viewpoint shift, before and after only.
@@ -176,7 +140,7 @@ class _EpisodeMaker:
         other = {**extra, "camera": camera, "of_episode": plan.name}
         other.pop("success_frame", None)
         before, after = self._seen(env, [run.states[0], run.states[-1]], camera, plan.index, 1, other)
-        return [episode, {**episode, "name": plan.names(self.opts)[1], "split": HELDOUT_SPLIT, "extra": other,
+        return [episode, {**episode, "name": _names(plan, self.opts)[1], "split": HELDOUT_SPLIT, "extra": other,
                           "before": before, "after": after, "frames": []}]
 
     def _seen(self, env: TaskEnv, states: list, camera: str, index: int, view: int, extra: dict) -> list:
@@ -238,7 +202,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     opts = _Options(seed=check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
                     size=check_int("size", size, 16, 4096),
                     frames=check_int("frames", frames, 2, 1000), randomize=randomize, heldout_cameras=heldout)
-    check_int("episodes", episodes, 0, _MAX_EPISODES)
+    check_int("episodes", episodes, 0, MAX_EPISODES)
     check_int("workers", workers, 1)
     require_simulator()  # before the output folder is made or any worker started
     out = Path(out)
@@ -262,7 +226,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
                          "frames, randomize or held-out cameras); use another --out folder or the original options",
                          key=options) as writer:
-        todo = [p for p in _plan(opts, episodes) if not all(writer.has(n) for n in p.names(opts))]
+        todo = [p for p in _plan(opts, episodes) if not all(writer.has(n) for n in _names(p, opts))]
         # Episodes of one task travel together, so each worker builds fewer task envs.
         by_task = [[p for p in todo if p.task == t] for t in opts.tasks]
         units = [ps[i:i + _UNIT] for ps in by_task for i in range(0, len(ps), _UNIT)]

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from spom.data.build import FAILURE_MODES
 from spom.data.metaworld.sim import Rollout, TaskEnv
 
-POLICY_FAILURES = ("early_stop", "noisy_policy", "wrong_target")
-FAILURE_MODES = ("instruction_swap", *POLICY_FAILURES)
+POLICY_FAILURES = FAILURE_MODES[1:]
 
 HOLD_STEPS = 20  # an early-stopped arm holds still this long, so objects settle
 STOP_FRACTION = (0.2, 0.8)  # early_stop: share of the expert's time to success that is run
