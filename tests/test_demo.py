@@ -3,6 +3,7 @@
 import json
 
 from spom.cli import main
+from spom.data.metaworld import DEFAULT_HELDOUT_TASKS
 from spom.predict import Predictor
 
 REPORT_KEYS = {"accuracy", "balanced_accuracy", "precision", "recall", "f1", "auroc", "ece", "brier",
@@ -27,6 +28,10 @@ def test_demo_end_to_end(tmp_path, capsys):
     held = report["seeds"]["contrastive"]["held_out"]["test-camera"]
     assert held["n"] == report["n"] and 0 <= held["accuracy"]["mean"] <= 1
     assert "SP-MW test-camera split (held out: cameras corner" in text
+    # and episodes of tasks training never saw (3 per 20 build episodes), per task
+    unseen = report["seeds"]["contrastive"]["held_out"]["test-task"]
+    assert unseen["n"] == 3 and set(unseen["per_task"]) <= set(DEFAULT_HELDOUT_TASKS)
+    assert "SP-MW test-task split (held out: tasks " in text
     # operating points chosen on validation, realised on test against their targets
     points = report["operating_points"]
     assert set(points) == {"default", "accuracy", "precision:0.95", "recall:0.95", "conformal:0.1"}

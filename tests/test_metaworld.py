@@ -187,7 +187,8 @@ def test_cli_builds_and_reports_bad_task(tmp_path, capsys):
     assert len(err) == 1 and "drawer-opne" in err[0]
 
 
-RANDOMISED = {**ARGS, "randomize": "full", "heldout_cameras": ["corner2", "corner3"]}
+RANDOMISED = {**ARGS, "randomize": "full", "heldout_cameras": ["corner2", "corner3"],
+              "heldout_tasks": ["button-press"]}
 
 
 @pytest.fixture(scope="module")
@@ -213,6 +214,38 @@ def test_a_randomised_build_draws_a_scene_per_episode_shared_by_its_images(rando
         assert np.abs(ours - theirs).mean() > 3  # seen otherwise
     card = json.loads((randomised / "card.json").read_text())
     assert card["build"]["randomize"] == "full" and card["build"]["heldout_cameras"] == ["corner2", "corner3"]
+
+
+def test_held_out_tasks_are_episodes_training_never_sees(randomised):
+    ds = read_dataset(randomised, strict=True)
+    unseen = ds.split("test-task")
+    assert [e.id for e in unseen] == ["task-episode0"]  # 3 per 20 build episodes
+    assert {e.extra["task"] for e in unseen} == {"button-press"}
+    assert "button-press" not in {e.extra["task"] for s in ("train", "valid", "test") for e in ds.split(s)}
+    e = unseen[0]
+    assert e.label is (e.extra["failure_mode"] is None) and e.extra["source"] == "metaworld" and not e.frames
+    if e.label:
+        assert e.instruction in INSTRUCTIONS["button-press"]
+    card = json.loads((randomised / "card.json").read_text())
+    assert card["build"]["heldout_tasks"] == card["heldout_tasks"] == ["button-press"]
+    assert card["splits"]["test-task"]["episodes"] == 1
+
+
+def test_the_plan_of_held_out_tasks_leaves_the_build_s_own_unchanged():
+    tasks = tuple(DEFAULT_TASKS)
+    plain = _plan(_Options(seed=0, tasks=tasks, cameras=("corner",), size=224, frames=16), 3000)
+    opts = _Options(seed=0, tasks=tasks, cameras=("corner",), size=224, frames=16,
+                    heldout_tasks=tuple(DEFAULT_HELDOUT_TASKS))
+    plans = _plan(opts, 3000)
+    assert plans[:3000] == plain
+    unseen = plans[3000:]
+    assert len(unseen) == 450 and {p.split for p in unseen} == {"test-task"}
+    assert len({p.name for p in plans}) == len(plans)  # no name, hence no folder, shared
+    counts = [sum(p.task == t for p in unseen) for t in DEFAULT_HELDOUT_TASKS]
+    assert max(counts) - min(counts) <= 1
+    negatives = [p.kind for p in unseen if p.kind != "success"]
+    assert 0.30 <= len(negatives) / len(unseen) <= 0.40 and "instruction_swap" in negatives
+    assert {p.key for p in unseen}.isdisjoint(p.key for p in plain)  # draws of their own
 
 
 def test_held_out_cameras_see_every_test_episode_and_nothing_else(randomised):
@@ -245,22 +278,27 @@ def test_a_randomised_build_is_deterministic_and_resumes(randomised, tmp_path):
 
 @pytest.mark.parametrize("kwargs, bad", [({"heldout_cameras": ["corner"]}, "also a training camera"),
                                          ({"heldout_cameras": ["side"]}, "side"),
-                                         ({"randomize": "heavy"}, "--randomize")])
+                                         ({"randomize": "heavy"}, "--randomize"),
+                                         ({"heldout_tasks": ["drawer-open"]}, "also a training task"),
+                                         ({"heldout_tasks": ["sweeep"]}, "sweeep.*--heldout-tasks")])
 def test_bad_scene_options_are_named(tmp_path, kwargs, bad):
     with pytest.raises(SpomError, match=bad):
         build_metaworld(tmp_path / "x", episodes=2, progress=False, **kwargs)
     assert not (tmp_path / "x").exists()
 
 
-def test_held_out_cameras_can_be_added_to_a_build_made_without_them(built, tmp_path):
+def test_held_out_cameras_and_tasks_can_be_added_to_a_build_made_without_them(built, tmp_path):
     import shutil
 
     out = tmp_path / "grown"
     shutil.copytree(built, out)
-    grown = build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner3"]})
+    grown = build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner3"], "heldout_tasks": ["sweep"]})
     ds = read_dataset(grown)
     assert len(ds.split("test-camera")) == len(ds.split("test")) > 0
+    assert [e.extra["task"] for e in ds.split("test-task")] == ["sweep"]
     assert {k: v for k, v in files(grown).items() if k.startswith(("train/", "valid/", "test/"))} == \
         {k: v for k, v in files(built).items() if k.startswith(("train/", "valid/", "test/"))}
     with pytest.raises(SpomError, match="another build"):  # but not swapped for others once there
-        build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner2"]})
+        build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner2"], "heldout_tasks": ["sweep"]})
+    with pytest.raises(SpomError, match="another build"):
+        build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner3"], "heldout_tasks": ["button-press"]})

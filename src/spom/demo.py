@@ -25,7 +25,7 @@ DEMO_HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes 
 
 def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = None, device="auto",
              precision: str = "fp32") -> dict:
-    from spom.data.metaworld import build_metaworld
+    from spom.data.metaworld import DEFAULT_HELDOUT_TASKS, build_metaworld
     from spom.experiment import train_run
     from spom.predict import Predictor
 
@@ -33,7 +33,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     seeds = tuple(seeds or DEMO_SEEDS)
     t0 = time.time()
     data = build_metaworld(out / "data", episodes=episodes or DEMO_EPISODES, seed=0,
-                           heldout_cameras=DEMO_HELDOUT_CAMERAS)
+                           heldout_cameras=DEMO_HELDOUT_CAMERAS, heldout_tasks=DEFAULT_HELDOUT_TASKS)
     ds = read_dataset(data, strict=True)
     t_data = time.time() - t0
     preset = get_preset("offline")
@@ -92,9 +92,9 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
 
 
 def describe_held_out(ds, split: str) -> str:
-    if split == "test-camera":
-        return "cameras " + ", ".join(sorted({e.extra.get("camera", "?") for e in ds.split(split)}))
-    return split
+    field = {"test-camera": "camera", "test-task": "task", "test-platform": "source"}[split]
+    names = sorted({str(e.extra.get(field, "?")) for e in ds.split(split)})
+    return f"{field}s " + ", ".join(names)
 
 
 def _fmt(ms: dict | None) -> str:

@@ -23,6 +23,10 @@ def register(sub) -> None:
     mw.add_argument("--heldout-cameras", nargs="*", default=[], metavar="CAMERA",
                     help="also write every test episode seen from one of these cameras (never a training one) "
                          "to the split test-camera, e.g. corner2 corner3 (default: none)")
+    mw.add_argument("--heldout-tasks", nargs="*", default=[], metavar="TASK",
+                    help="tasks training never sees: the build adds episodes of them (3 per 20) to the split "
+                         "test-task, e.g. plate-slide-side plate-slide-back-side button-press sweep pick-out-of-hole "
+                         "(the demo's; default: none)")
     mw.add_argument("--randomize", choices=["none", "light", "full"], default="none",
                     help="per-episode camera pose, lighting and camera effects (blur, noise, JPEG, resolution); "
                          "before and after share them" + D)
@@ -87,7 +91,7 @@ def metaworld(a) -> None:
 
     _wrote(build_metaworld(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size,
                            seed=a.seed, workers=a.workers, frames=a.frames, randomize=a.randomize,
-                           heldout_cameras=a.heldout_cameras))
+                           heldout_cameras=a.heldout_cameras, heldout_tasks=a.heldout_tasks))
 
 
 def rt1(a) -> None:

@@ -51,25 +51,45 @@ class Plan:
     kind: str  # "success" or a failure mode
     split: str
     camera: str
+    series: int = 0  # 0: the build's episodes; 1: those of its held-out tasks (split test-task)
 
     @property
     def name(self) -> str:
-        return f"episode{self.index}"
+        return f"{'task-' if self.series else ''}episode{self.index}"
+
+    @property
+    def key(self) -> int:
+        """The plan's part of every draw's key (its rollout seeds, scene and words): the index,
+        or past every index of the build for a held-out task's episode."""
+        return self.series * MAX_EPISODES + self.index
 
 
-def plan_episodes(seed: int, episodes: int, tasks, cameras) -> list[Plan]:
+TASK_SPLIT = "test-task"
+HELDOUT_TASK_SHARE = (3, 20)  # held-out-task episodes per build episode: as many as test has
+
+
+def plan_episodes(seed: int, episodes: int, tasks, cameras, series: int = 0) -> list[Plan]:
     """Task, kind, split and camera of every episode. Each depends only on the seed and the
     episodes before it, so a longer build extends a shorter one; tasks, the mix and the cameras
     are balanced within every block, and splits within every kind (each split gets its share of
-    every failure mode, so test accuracy per mode is not left to chance)."""
+    every failure mode, so test accuracy per mode is not left to chance). Series 1 plans the
+    episodes of held-out tasks, all in split test-task, from draws of their own."""
     plans, seen = [], {}
+    salt = 100 * series
     for i in range(episodes):
-        kind = shuffled(KIND_BLOCK, seed, 2, i)
+        kind = shuffled(KIND_BLOCK, seed, salt + 2, i)
         j = seen[kind] = seen.get(kind, -1) + 1  # how many of this kind came before
-        salt = 3 + 10 * (["success", *FAILURE_MODES].index(kind))
-        plans.append(Plan(i, shuffled(tasks, seed, 1, i), kind, shuffled(SPLIT_BLOCK, seed, salt, j),
-                          shuffled(cameras, seed, 4, i)))
+        split = shuffled(SPLIT_BLOCK, seed, salt + 3 + 10 * (["success", *FAILURE_MODES].index(kind)), j) \
+            if series == 0 else TASK_SPLIT
+        plans.append(Plan(i, shuffled(tasks, seed, salt + 1, i), kind, split, shuffled(cameras, seed, salt + 4, i),
+                          series))
     return plans
+
+
+def heldout_task_episodes(episodes: int) -> int:
+    """How many episodes of held-out tasks a build of `episodes` adds."""
+    num, den = HELDOUT_TASK_SHARE
+    return episodes * num // den
 
 
 def shuffled(block, seed: int, salt: int, i: int):
