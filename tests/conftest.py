@@ -46,7 +46,7 @@ def make_images(rng, success: bool, size: int = 48):
 
 
 def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), seed: int = 0,
-                    narratives: bool = False, frames: bool = False):
+                    narratives: bool = False, frames: bool = False, source: str = "synthetic"):
     """frames: validation and test episodes get 4 frames (a success turns at frame 2) and
     success_frame, as SP-MW builds them."""
     rng = np.random.default_rng(seed)
@@ -58,7 +58,7 @@ def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), see
                 success = i % 3 != 0
                 mode = None if success else ("early_stop" if i % 2 else "instruction_swap")
                 before, after = make_images(rng, success)
-                extra = {"task": task, "failure_mode": mode, "source": "synthetic", "seed": n}
+                extra = {"task": task, "failure_mode": mode, "source": source, "seed": n}
                 if narratives:  # what a captioner would say about each image
                     extra["narrative_before"] = "in the image, the drawer is closed."
                     extra["narrative_after"] = ("in the image, the top is bright white." if success

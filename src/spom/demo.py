@@ -92,7 +92,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
 
 
 def describe_held_out(ds, split: str) -> str:
-    field = {"test-camera": "camera", "test-task": "task", "test-platform": "source"}[split]
+    field = {"test-camera": "camera", "test-task": "task", "test-platform": "platform"}[split]
     names = sorted({str(e.extra.get(field, "?")) for e in ds.split(split)})
     return f"{field}s " + ", ".join(names)
 

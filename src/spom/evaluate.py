@@ -15,11 +15,14 @@ from spom.train import predict_logits, probs_from_logits, swap_candidates
 
 
 def episode_report(episodes: list[Episode], probs: np.ndarray, threshold: float, extra: dict | None = None) -> dict:
-    cameras = [e.extra.get("camera") for e in episodes]  # where the dataset records them (SP-MW)
+    def recorded(field):  # where the dataset records them: cameras (SP-MW), platforms (spom data mix)
+        names = [e.extra.get(field) for e in episodes]
+        return names if any(n is not None for n in names) else None
+
     report = classification_report([e.label for e in episodes], probs, threshold,
                                    tasks=[e.task for e in episodes],
                                    failure_modes=[e.failure_mode for e in episodes],
-                                   cameras=cameras if any(c is not None for c in cameras) else None)
+                                   cameras=recorded("camera"), platforms=recorded("platform"))
     return {**report, **(extra or {})}
 
 

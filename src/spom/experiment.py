@@ -201,7 +201,7 @@ def held_out_scores(model, table, episodes, temperature: float, precision: str) 
     r = episode_report(episodes, probs, THRESHOLD)
     return {"n": r["n"], "accuracy": r["accuracy"], "auroc": r["auroc"], "ece": r["ece"],
             **{f"per_{what}": {k: v["accuracy"] for k, v in r[f"per_{what}"].items()}
-               for what in ("camera", "task") if r.get(f"per_{what}")}}
+               for what in ("camera", "task", "platform") if r.get(f"per_{what}")}}
 
 
 def held_out_summary(scores: list[dict]) -> dict:
@@ -210,7 +210,7 @@ def held_out_summary(scores: list[dict]) -> dict:
     for k in ("accuracy", "auroc", "ece"):
         if None not in (values := [x[k] for x in scores]):
             out[k] = mean_std(values)
-    for k in ("per_camera", "per_task"):  # accuracy per camera / task, over seeds
+    for k in ("per_camera", "per_task", "per_platform"):  # accuracy per camera / task / platform, over seeds
         if k in scores[0]:
             out[k] = {name: mean_std([x[k][name] for x in scores]) for name in scores[0][k]}
     return out

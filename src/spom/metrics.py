@@ -34,6 +34,7 @@ def classification_report(
     tasks=None,
     failure_modes=None,
     cameras=None,
+    platforms=None,
     n_bins: int = 10,
     n_boot: int = 1000,
     seed: int = 0,
@@ -42,7 +43,7 @@ def classification_report(
 
     labels: bools (True = success); probs: P(success) in [0, 1]. tasks / failure_modes are
     optional per-sample names; without them per_task / per_failure_mode are {}; with cameras
-    (per-sample camera names) per_camera is added. In
+    or platforms (per-sample names) per_camera / per_platform is added. In
     per_failure_mode a sample with failure mode None goes under "success" if it succeeded,
     else under "unknown". accuracy_ci95 is a seeded percentile bootstrap over samples.
     """
@@ -58,6 +59,7 @@ def classification_report(
     tasks = _check_names(tasks, n, "tasks")
     failure_modes = _check_names(failure_modes, n, "failure_modes")
     cameras = _check_names(cameras, n, "cameras")
+    platforms = _check_names(platforms, n, "platforms")
 
     pred = p >= threshold
     correct = pred == y
@@ -98,6 +100,7 @@ def classification_report(
         "per_task": per_task,
         "per_failure_mode": per_mode,
         **({"per_camera": per(cameras)} if cameras is not None else {}),
+        **({"per_platform": per(platforms)} if platforms is not None else {}),
         "accuracy_ci95": _bootstrap_ci(correct, n_boot, seed),
     }
 

@@ -1,4 +1,4 @@
-"""`spom data metaworld | rt1 | lerobot | import`: build success-prediction datasets (spom.data)."""
+"""`spom data metaworld | rt1 | lerobot | mix | import`: build success-prediction datasets (spom.data)."""
 
 from __future__ import annotations
 
@@ -48,6 +48,15 @@ def register(sub) -> None:
     _recipe_args(lr)
     lr.add_argument("--camera", required=True, help="camera key, e.g. observation.images.top")
     lr.set_defaults(func=lerobot)
+
+    mx = data.add_parser("mix", help="several datasets as one (e.g. SP-MW and SP-Panda), platform recorded")
+    mx.add_argument("sources", nargs="+", metavar="DATASET", help="dataset folders (at least two)")
+    mx.add_argument("--out", required=True, help=OUT_HELP)
+    mx.add_argument("--test-platform", default=None, metavar="PLATFORM",
+                    help="hold this platform out whole (e.g. panda-gym): its test episodes become the split "
+                         "test-platform, the rest of it is left out (default: none)")
+    mx.add_argument("--link", action="store_true", help="symlink images instead of copying")
+    mx.set_defaults(func=mix)
 
     im = data.add_parser("import", help="your own data from a CSV / JSON-lines manifest")
     im.add_argument("--manifest", required=True,
@@ -107,6 +116,12 @@ def lerobot(a) -> None:
 
     source = LeRobotSource(a.source, camera=a.camera, success=a.success_column)
     _wrote(build(source, a.out, _recipe_config(a), Path(a.source).resolve().name))
+
+
+def mix(a) -> None:
+    from spom.data.mix import mix_datasets
+
+    _wrote(mix_datasets(a.sources, a.out, test_platform=a.test_platform, link=a.link))
 
 
 def manifest(a) -> None:
