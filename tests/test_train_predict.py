@@ -146,3 +146,64 @@ def dataclasses_replace_labels(table):
     import dataclasses
 
     return dataclasses.replace(table, labels=None)
+
+
+
+def _grounded_dataset(root):
+    """Two tasks whose successes look different (the top or the bottom half lights up), so an
+    episode's instruction decides its label; failures leave the image unchanged, and half the
+    validation successes are asked with the other task's instruction (label failure)."""
+    import numpy as np
+
+    from spom.data.layout import DatasetWriter
+
+    rng = np.random.default_rng(0)
+    sentences = {"drawer-open": "open the drawer", "drawer-close": "close the drawer"}
+    with DatasetWriter(root) as w:
+        for n in range(64):
+            task = list(sentences)[n % 2]
+            success = n % 3 != 2
+            before = rng.integers(0, 120, (48, 48, 3), dtype=np.uint8)
+            after = before.copy()
+            if success:
+                after[:24 if task == "drawer-open" else 48][24 if task == "drawer-close" else 0:] = 255
+            swap = success and n >= 48 and n % 4 < 2
+            said = list(sentences)[(n + swap) % 2]
+            w.write(f"episode{n}", "train" if n < 48 else "valid", sentences[said], before, after, success and not swap,
+                    {"task": task, "failure_mode": "instruction_swap" if swap else None if success else "early_stop"})
+    return read_dataset(root)
+
+
+def test_the_grounding_objective_pairs_true_successes_with_swapped_instructions(tmp_path):
+    """Each success left true comes again with one of its swap candidates, and training on the
+    hinge tells more of the swapped instructions apart than the cross-entropy alone."""
+    import dataclasses
+
+    import numpy as np
+    import torch
+
+    from conftest import tiny_preset
+    from spom.experiment import load_tables, resolve_representation
+    from spom.train import epoch_batches, fit, predict_logits, swap_candidates
+
+    ds = _grounded_dataset(tmp_path / "data")
+    preset = resolve_representation(tiny_preset(epochs=10), ds)
+    tables, _, _ = load_tables(ds, preset, tmp_path / "cache", progress=False)
+    train, valid = tables["train"], tables["valid"]
+    tasks = [e.task for e in ds.split("train")]
+    candidates = swap_candidates(train, tasks)
+    on = dataclasses.replace(preset.train, grounding_margin=4.0)
+    for (idx, instr), target, pairs in epoch_batches(train, on, np.random.default_rng(0), candidates):
+        n = len(target)
+        assert len(idx) == n + len(pairs) and bool((target[pairs] == 1).all())
+        assert all(int(instr[n + k]) in candidates[int(idx[p])] for k, p in enumerate(pairs))
+        assert bool((idx[n:] == idx[pairs]).all())
+
+    def swapped_validation_accuracy(cfg):  # on the validation successes asked with the other instruction
+        model, _ = fit(preset.decoder, cfg, train, valid, tasks, progress=False)
+        rows = torch.tensor([i for i, e in enumerate(ds.split("valid")) if e.failure_mode == "instruction_swap"])
+        return float((predict_logits(model, valid, rows=rows).argmax(1) == 0).float().mean())
+
+    assert swapped_validation_accuracy(on) > swapped_validation_accuracy(preset.train)
+    with pytest.raises(SpomError, match="train.grounding_margin"):
+        dataclasses.replace(preset.train, grounding_margin=-1.0)

@@ -40,6 +40,12 @@ class TrainConfig:
     # Fraction of each batch's successes re-paired with another task's instruction (nearest in
     # language space, so antonyms first) and labelled failure, as SP-RT-1 built its negatives.
     swap_augment: float = 0.25
+    # Instruction grounding: each success left true is also asked with one of its swap
+    # candidates (antonym / nearest other task), and its logit margin s = z_success - z_failure
+    # must exceed the swapped one's by grounding_margin (hinge, weight grounding_weight), on top
+    # of the cross-entropy. 0: off.
+    grounding_margin: float = 0.0
+    grounding_weight: float = 1.0
     seed: int = 0
     # Image backbones fine-tuned end to end with the decoder (the paper's unfrozen table; no
     # feature cache for them), at their own small learning rate.
@@ -60,6 +66,9 @@ class TrainConfig:
                 "train.weight_decay", "must be a number of at least 0", self.weight_decay)
         require(_number(self.swap_augment) and 0.0 <= self.swap_augment < 1.0, "train.swap_augment",
                 "must be a number in [0, 1)", self.swap_augment)
+        for name in ("grounding_margin", "grounding_weight"):
+            v = getattr(self, name)
+            require(_number(v) and math.isfinite(v) and v >= 0, f"train.{name}", "must be a number of at least 0", v)
         require(isinstance(self.unfreeze, list) and all(isinstance(n, str) and n for n in self.unfreeze),
                 "train.unfreeze", "must be a list of backbone names", self.unfreeze)
 
@@ -208,9 +217,11 @@ def projected_seconds(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTa
 
 
 def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generator, candidates) -> list:
-    """One epoch's batches in training order: (sample indices, instruction indices), targets. A
-    fraction cfg.swap_augment of the successes get one of their swap candidates' instructions
-    and the label failure."""
+    """One epoch's batches in training order: (sample indices, instruction indices), targets,
+    pairs. A fraction cfg.swap_augment of the successes get one of their swap candidates'
+    instructions and the label failure. With grounding, the successes left true (rows `pairs`)
+    come again after the batch's own rows (row len(targets) + k pairs with row pairs[k]), each with
+    one of its swap candidates' instructions."""
     order = torch.from_numpy(rng.permutation(len(train)))
     out = []
     for start in range(0, len(order), cfg.batch_size):
@@ -224,8 +235,22 @@ def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generato
                 if target[j] == 1 and candidates[i] and rng.random() < cfg.swap_augment:
                     instr[j] = candidates[i][rng.integers(len(candidates[i]))]
                     target[j] = 0
-        out.append(((idx, instr), target))
+        pairs = torch.zeros(0, dtype=torch.long)
+        if cfg.grounding_margin > 0:
+            pairs = torch.tensor([j for j, i in enumerate(idx.tolist()) if target[j] == 1 and candidates[i]],
+                                 dtype=torch.long)
+            swapped = [candidates[i][rng.integers(len(candidates[i]))] for i in idx[pairs].tolist()]
+            idx = torch.cat([idx, idx[pairs]])
+            instr = torch.cat([instr, torch.tensor(swapped, dtype=instr.dtype)])
+        out.append(((idx, instr), target, pairs))
     return out
+
+
+def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """The hinge on the success margins of each true success (row pairs[k]) and of itself
+    asked with a swapped instruction (row n + k)."""
+    s = (logits[:, 1] - logits[:, 0]).float()
+    return cfg.grounding_weight * F.relu(cfg.grounding_margin - (s[pairs] - s[n:])).mean()
 
 
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
@@ -252,7 +277,10 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     s = cfg.swap_augment
     counts = torch.tensor([n_neg + s * n_pos, (1 - s) * n_pos]).clamp(min=1.0)
     weights = (counts.sum() / counts).to(device)
-    candidates = swap_candidates(train, train_tasks) if cfg.swap_augment > 0 else None
+    if group is not None and cfg.grounding_margin > 0:
+        raise SpomError("train.grounding_margin: not supported when several processes train one model; "
+                        "train in one process or set it to 0")
+    candidates = swap_candidates(train, train_tasks) if cfg.swap_augment > 0 or cfg.grounding_margin > 0 else None
     best = {"valid_accuracy": -1.0, "epoch": -1}
     best_state = None
     history = []
@@ -264,19 +292,22 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
         # The next batch's features are read (from the feature store: disk) while this one trains.
         batches = epoch_batches(train, cfg, rng, candidates)
         if group is not None:  # this process's slice of each batch (every slice non-empty)
-            batches = [((idx[group.share(len(idx))], instr[group.share(len(idx))]), (target, group.share(len(idx))))
-                       for (idx, instr), target in batches if len(idx) >= group.world]
-        for ((idx, _), target), inputs in prefetched(batches, lambda b: train.batch(*b[0])):
+            batches = [((idx[group.share(len(idx))], instr[group.share(len(idx))]), (target, group.share(len(idx))), pairs)
+                       for (idx, instr), target, pairs in batches if len(idx) >= group.world]
+        for ((idx, _), target, pairs), inputs in prefetched(batches, lambda b: train.batch(*b[0])):
             with autocast(device, precision):
                 logits = model(*on_device(inputs, device))
                 if group is None:
-                    loss = F.cross_entropy(logits.float(), target.to(device), weight=weights)
+                    n = len(target)
+                    loss = F.cross_entropy(logits[:n].float(), target.to(device), weight=weights)
+                    if len(pairs):
+                        loss = loss + grounding_loss(logits, n, pairs.to(device), cfg)
                 else:  # the whole batch's weighted mean: this slice's weighted sum over all weights
                     whole, mine = target[0].to(device), target[1]
                     loss = F.cross_entropy(logits.float(), whole[mine], weight=weights, reduction="sum") \
                         / weights[whole].sum()
             optimiser_step(model, opt, scaler, loss, group)
-            total += loss.item() * (len(idx) if group is None else len(target[0]))
+            total += loss.item() * (len(target) if group is None else len(target[0]))
         if group is not None:
             total = total_over_processes(total, device)
         if not math.isfinite(total):  # the weights are NaN from here on: nothing left to select
