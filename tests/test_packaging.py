@@ -111,9 +111,9 @@ def test_the_simulator_is_an_extra_that_test_and_demo_pull_in():
 
 def test_every_import_is_declared_and_every_declaration_imported():
     modules = imported_modules()
-    assert {"torch", "numpy", "PIL", "metaworld", "pyarrow", "av", "crc32c"} <= set(modules)  # really read
+    assert {"torch", "numpy", "PIL", "metaworld", "pybullet", "panda_gym", "pyarrow", "av", "crc32c"} <= set(modules)
     dists = {m: canonicalize_name(DISTRIBUTION.get(m, m)) for m in modules}
-    runtime = declared(["sim", "robot", "serve", "ray", "tensorboard"])
+    runtime = declared(["sim", "panda", "robot", "serve", "ray", "tensorboard"])
     missing = {m: f for m, f in modules.items() if dists[m] not in runtime}
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
     unused = runtime - set(dists.values()) - set(NOT_IMPORTED)
@@ -184,3 +184,18 @@ def test_no_simulator_is_one_line(module, monkeypatch, tmp_path, capsys):
     assert not (tmp_path / "sp-mw").exists()
     assert main(["data", "metaworld", "--out", str(tmp_path / "cli"), "--episodes", "2"]) == 2
     assert capsys.readouterr().err == "spom: error: SP-MW needs the simulator: pip install 'spom[sim]'\n"
+
+
+@pytest.mark.parametrize("module", ["pybullet", "panda_gym"])
+def test_no_panda_simulator_is_one_line(module, monkeypatch, tmp_path, capsys):
+    from spom.cli import main
+    from spom.data.panda import build_panda
+
+    assert {"panda-gym", "pybullet"} == {canonicalize_name(Requirement(r).name) for r in EXTRAS["panda"]}
+    assert {"panda-gym", "pybullet"} <= declared(["test"]) and not {"panda-gym", "pybullet"} & declared(())
+    monkeypatch.setitem(sys.modules, module, None)  # as if not installed
+    with pytest.raises(SpomError, match=r"^SP-Panda needs the simulator: pip install 'spom\[panda\]'$"):
+        build_panda(tmp_path / "sp-panda", episodes=2, workers=1, progress=False)
+    assert not (tmp_path / "sp-panda").exists()
+    assert main(["data", "panda", "--out", str(tmp_path / "cli"), "--episodes", "2"]) == 2
+    assert capsys.readouterr().err == "spom: error: SP-Panda needs the simulator: pip install 'spom[panda]'\n"

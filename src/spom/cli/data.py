@@ -1,4 +1,4 @@
-"""`spom data metaworld | rt1 | lerobot | import`: build success-prediction datasets (spom.data)."""
+"""`spom data metaworld | panda | rt1 | lerobot | import`: build success-prediction datasets (spom.data)."""
 
 from __future__ import annotations
 
@@ -32,6 +32,26 @@ def register(sub) -> None:
     mw.add_argument("--frames", type=int, default=16,
                     help="video frames per validation and test episode (their `frames/`)" + D)
     mw.set_defaults(func=metaworld)
+
+    pa = data.add_parser("panda", help="SP-Panda: success prediction data from panda-gym (PyBullet) rollouts")
+    pa.add_argument("--out", required=True, help=OUT_HELP)
+    pa.add_argument("--episodes", type=int, default=200,
+                    help="episodes in all; a larger number extends a finished build" + D)
+    pa.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
+                    help="panda-gym tasks: reach push slide pick-and-place stack (default: those whose "
+                         "scripted expert is reliable)")
+    pa.add_argument("--camera", nargs="+", default=["front"],
+                    help="one or more cameras (front side corner top left); with several, each episode "
+                         "uses one of them" + D)
+    pa.add_argument("--heldout-cameras", nargs="*", default=[], metavar="CAMERA",
+                    help="also write every test episode seen from one of these cameras (never a training one) "
+                         "to the split test-camera, e.g. side left (default: none)")
+    pa.add_argument("--size", type=int, default=224, help="image width and height in pixels" + D)
+    pa.add_argument("--seed", type=int, default=0, help="seed of every choice: same seed, same files" + D)
+    pa.add_argument("--workers", type=int, default=2, help="parallel simulator processes" + D)
+    pa.add_argument("--frames", type=int, default=16,
+                    help="video frames per validation and test episode (their `frames/`)" + D)
+    pa.set_defaults(func=panda)
 
     rt = data.add_parser("rt1", help="SP-RT-1 from RT-1 (fractal20220817_data), RLDS or LeRobot")
     _recipe_args(rt)
@@ -88,6 +108,13 @@ def metaworld(a) -> None:
     _wrote(build_metaworld(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size,
                            seed=a.seed, workers=a.workers, frames=a.frames, randomize=a.randomize,
                            heldout_cameras=a.heldout_cameras))
+
+
+def panda(a) -> None:
+    from spom.data.panda import build_panda
+
+    _wrote(build_panda(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size, seed=a.seed,
+                       workers=a.workers, frames=a.frames, heldout_cameras=a.heldout_cameras))
 
 
 def rt1(a) -> None:
