@@ -124,6 +124,32 @@ def test_writer_removes_what_a_killed_build_left_and_nothing_else(tmp_path):
     assert [p.split(":")[0] for p in read_dataset(root).problems] == ["mine"]
 
 
+def test_an_interrupt_between_an_episode_s_rename_and_its_entry_is_undone_on_the_rerun(tmp_path, monkeypatch):
+    """Ctrl-C lands after the folder is in place but before info.json lists it; the flush on the
+    way out must keep its note, so the rerun removes the folder and makes the episode again
+    (it used to refuse: 'already exists and is not an episode of this dataset')."""
+    import spom.data.layout as layout
+
+    root = _write(tmp_path / "d", n=1)
+    real = layout.replace_dir
+
+    def renamed_then_interrupted(tmp, final):
+        real(tmp, final)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(layout, "replace_dir", renamed_then_interrupted)
+    img = np.zeros((8, 8, 3), np.uint8)
+    with pytest.raises(KeyboardInterrupt), DatasetWriter(root) as w:
+        w.write("episode1", "train", "x", img, img, True)
+    assert (root / "train/episode1").is_dir() and "episode1" not in json.loads((root / "info.json").read_text())
+    monkeypatch.setattr(layout, "replace_dir", real)
+    with DatasetWriter(root) as w:
+        assert not w.has("episode1") and not (root / "train/episode1").exists()
+        w.write("episode1", "train", "x", img, img, True)
+    assert [e.id for e in read_dataset(root, strict=True).split("train")] == ["episode0", "episode1"]
+    assert not (root / DatasetWriter.PENDING).exists()
+
+
 def test_writer_never_writes_over_a_folder_it_did_not_write(tmp_path):
     root = _write(tmp_path / "d", n=2)
     (root / "train/episode5").mkdir()

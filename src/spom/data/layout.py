@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from spom.atomic import atomic_write_json, replace_dir, writing
+from spom.atomic import atomic_write_bytes, atomic_write_json, replace_dir, writing
 from spom.data.episode import Episode
 from spom.data.images import check_image_file, image_error, is_image_file, save_jpeg
 from spom.data.io import read_json
@@ -263,7 +263,15 @@ class DatasetWriter:
     def flush(self) -> None:
         ordered = dict(sorted(self.info.items(), key=lambda kv: _episode_sort_key(kv[0])))
         atomic_write_json(self.info_path, ordered)
-        self._pending.unlink(missing_ok=True)  # every noted episode is in info.json now
+        # Notes of episodes now listed are dropped; one whose entry is missing (an interrupt
+        # between its folder's rename and its entry, then this flush on the way out) is kept,
+        # so the next open removes its folder and the build makes it again.
+        notes = self._pending.read_text().splitlines() if self._pending.is_file() else []
+        left = [n for n in notes if n.partition("/")[2] not in self.info]
+        if left:
+            atomic_write_bytes(self._pending, "".join(f"{n}\n" for n in left).encode(), durable=False)
+        else:
+            self._pending.unlink(missing_ok=True)
         self._flushed_at = time.monotonic()
 
 

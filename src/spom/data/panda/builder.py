@@ -9,9 +9,6 @@ so parallel workers and resumed builds give the same bytes.
 
 from __future__ import annotations
 
-import signal
-import threading
-from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -143,26 +140,6 @@ class _EpisodeMaker:
                           "before": before, "after": after, "frames": []}]
 
 
-@contextmanager
-def _whole_writes():
-    """Ctrl-C held back until the episodes being written are whole and listed. (DatasetWriter
-    drops its pending notes on the flush an interrupt triggers, so an interrupt between an
-    episode folder's rename and its info.json entry would leave an unlisted folder that the
-    rerun refuses to overwrite.)"""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield
-        return
-    caught = []
-    signal.signal(signal.SIGINT, lambda *_: caught.append(True))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    if caught:
-        raise KeyboardInterrupt
-
-
 def _check_tasks(tasks) -> tuple:
     if tasks is None:
         return tuple(DEFAULT_TASKS)
@@ -239,10 +216,9 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
 
         def save(results):
             for r in results:
-                with _whole_writes():
-                    if not writer.has(r["name"]):  # a kill may have left an episode without its held-out copy
-                        writer.write(r["name"], r["split"], r["instruction"], r["before"], r["after"],
-                                     r["label"], r["extra"], r["frames"])
+                if not writer.has(r["name"]):  # a kill may have left an episode without its held-out copy
+                    writer.write(r["name"], r["split"], r["instruction"], r["before"], r["after"],
+                                 r["label"], r["extra"], r["frames"])
                 if r["split"] != HELDOUT_SPLIT:
                     bar.update()
 
