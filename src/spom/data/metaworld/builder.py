@@ -1,5 +1,5 @@
-"""The SP-MW build: which episodes (the plan) and how each is made (rollouts with their labels,
-rendered); spom.data.workers runs them in parallel.
+"""The SP-MW build: which episodes (the plan, spom.data.build) and Meta-World's hooks for making
+them (spom.data.simulated: rollouts with their labels, rendered, in parallel workers).
 
 Each episode is a pure function of (seed, episode index, options): its rollout seed, task, kind
 and split are derived from them, so parallel workers and resumed builds give the same bytes.
@@ -8,19 +8,15 @@ and split are derived from them, so parallel workers and resumed builds give the
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
-import numpy as np
-from tqdm import tqdm
-
-from spom.data.build import (MAX_EPISODES, TASK_SPLIT, Plan, check_int, heldout_task_episodes, plan_episodes,
-                             previous_build, resumable_build, rng, rollout_seed)
+from spom.data.build import (MAX_EPISODES, Plan, check_int, heldout_task_episodes, plan_episodes, previous_build,
+                             resumable_build, rng)
 from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
 from spom.data.metaworld.scene import LEVELS, camera_effects, draw_scene
-from spom.data.metaworld.sim import CAMERAS, Rollout, TaskEnv, quiet_simulator, require_simulator
-from spom.data.workers import make_episodes
+from spom.data.metaworld.sim import CAMERAS, TaskEnv, quiet_simulator, require_simulator
+from spom.data.simulated import EpisodeMaker, check_cameras, write_episodes
 from spom.errors import SpomError
 
 # Experts that succeed reliably (≥ 18/20 seeds, success flag stable once reached; checked with
@@ -38,9 +34,6 @@ DEFAULT_TASKS = [
 DEFAULT_HELDOUT_TASKS = ["plate-slide-side", "plate-slide-back-side", "button-press", "sweep", "pick-out-of-hole"]
 
 RECIPE_VERSION = 2  # bumped when the same options would plan different episodes (2: stratified splits)
-TRIES_PER_MODE = 4  # seeds a policy failure mode gets before the next mode is tried
-SUCCESS_TRIES = 10  # seeds the expert gets to succeed
-_UNIT = 8  # episodes of one task sent to a worker at a time (fewer envs per worker)
 
 
 @dataclass(frozen=True)
@@ -55,12 +48,6 @@ class _Options:
     heldout_tasks: tuple = ()  # tasks training never sees, episodes of them in split test-task
 
 
-HELDOUT_SPLIT = "test-camera"
-
-
-def _names(plan: Plan, opts: _Options) -> list[str]:
-    """The episodes a plan writes: itself, and its held-out-camera copy (test only)."""
-    return [plan.name] + ([f"{plan.name}-heldout"] if plan.split == "test" and opts.heldout_cameras else [])
 
 
 def _plan(opts: _Options, episodes: int) -> list[Plan]:
@@ -70,87 +57,32 @@ def _plan(opts: _Options, episodes: int) -> list[Plan]:
          if opts.heldout_tasks else [])
 
 
-class _EpisodeMaker:
-    """Runs and renders planned episodes; keeps one env per task."""
+class _EpisodeMaker(EpisodeMaker):
+    """SP-MW's hooks: Meta-World envs, its scripted policies, the degraded experts, the
+    Meta-World sentences, renders under the episode's scene draws."""
 
-    def __init__(self, opts: _Options):
-        self.opts = opts
-        self.envs: dict[str, TaskEnv] = {}
+    source = "metaworld"
 
-    def env(self, task: str) -> TaskEnv:
-        if task not in self.envs:
-            self.envs[task] = TaskEnv(task, self.opts.size)
-        return self.envs[task]
+    def new_env(self, task: str) -> TaskEnv:
+        return TaskEnv(task, self.opts.size)
 
-    def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
-        self.envs.clear()
+    def expert(self, env: TaskEnv) -> Actor:
+        return Actor(env.policy)
 
-    def _success(self, plan: Plan) -> tuple[int, Rollout]:
-        env = self.env(plan.task)
-        for attempt in range(SUCCESS_TRIES):
-            seed = rollout_seed(self.opts.seed, plan.key, attempt)
-            run = env.rollout(seed, Actor(env.policy))
-            if run.succeeded:
-                return seed, run
-        raise SpomError(f"task {plan.task}: the scripted expert did not succeed in "
-                        f"{SUCCESS_TRIES} tries ({plan.name}); choose other --tasks")
+    def failure_modes(self, plan: Plan) -> list[str]:
+        return [plan.kind] + [m for m in POLICY_FAILURES if m != plan.kind]
 
-    def _failure(self, plan: Plan) -> tuple[int, str, Rollout]:
-        """A rollout Meta-World says failed: the planned mode first, then the others."""
-        env = self.env(plan.task)
-        modes = [plan.kind] + [m for m in POLICY_FAILURES if m != plan.kind]
-        attempt = 0
-        for mode in modes:
-            for _ in range(TRIES_PER_MODE):
-                seed = rollout_seed(self.opts.seed, plan.key, attempt)
-                attempt += 1
-                run = degraded_rollout(env, seed, mode, rng(seed, 1))
-                if run is not None and not run.succeeded:
-                    return seed, mode, run
-        raise SpomError(f"task {plan.task}: no failed rollout in {attempt} tries "
-                        f"({plan.name}); choose other --tasks")
+    def degraded(self, env: TaskEnv, seed: int, mode: str):
+        return degraded_rollout(env, seed, mode, rng(seed, 1))
 
-    def make(self, plan: Plan) -> list[dict]:
-        if plan.kind in POLICY_FAILURES:
-            seed, mode, run = self._failure(plan)
-        else:
-            seed, run = self._success(plan)
-            mode = None if plan.kind == "success" else plan.kind
-        words = rng(seed, 2)  # the instruction's draws
-        swapped = mode == "instruction_swap"
-        said = swap_task(plan.task, self.opts.tasks + self.opts.heldout_tasks, words) if swapped else plan.task
-        env = self.env(plan.task)
-        extra = {"task": plan.task, "source": "metaworld", "seed": seed, "failure_mode": mode,
-                 "camera": plan.camera, "steps": run.steps, "instruction_task": said}
-        # Only the frames kept are rendered: first and last, and K evenly spaced for validation
-        # (where a stream's alarm rule is chosen) and test (where it is measured).
-        video = plan.split in ("valid", "test")
-        picks = np.linspace(0, run.steps, self.opts.frames if video else 2).round().astype(int)
-        images = self._seen(env, [run.states[i] for i in picks], plan.camera, plan.key, 0, extra)
-        if video:
-            # the first frame at which the instruction is fulfilled; a swapped one never is
-            hits = [k for k, i in enumerate(picks) if run.success_at(i)]
-            extra["success_frame"] = hits[0] if hits and not swapped else None
-        episode = {"name": plan.name, "split": plan.split, "instruction": paraphrase(said, words),
-                   "label": mode is None, "extra": extra, "before": images[0], "after": images[-1],
-                   "frames": images if video else []}
-        if len(_names(plan, self.opts)) == 1:
-            return [episode]
-        # The same rollout from a camera training never saw (and its own pose and light draws):
-        # a paired measure of viewpoint shift, before and after only.
-        cams = self.opts.heldout_cameras
-        camera = cams[int(rng(self.opts.seed, 7, plan.key).integers(len(cams)))]
-        other = {**extra, "camera": camera, "of_episode": plan.name}
-        other.pop("success_frame", None)
-        before, after = self._seen(env, [run.states[0], run.states[-1]], camera, plan.key, 1, other)
-        return [episode, {**episode, "name": _names(plan, self.opts)[1], "split": HELDOUT_SPLIT, "extra": other,
-                          "before": before, "after": after, "frames": []}]
+    def swapped_task(self, task: str, words) -> str:
+        return swap_task(task, self.opts.tasks + self.opts.heldout_tasks, words)
 
-    def _seen(self, env: TaskEnv, states: list, camera: str, key: int, view: int, extra: dict) -> list:
-        """The states rendered from `camera` under the episode's scene draws (view 0: its own
-        camera, 1: the held-out one), recorded in extra["scene"] when randomised."""
+    def sentence(self, task: str, words) -> str:
+        return paraphrase(task, words)
+
+    def render(self, env: TaskEnv, states: list, camera: str, key: int, view: int, extra: dict) -> list:
+        """Under the episode's scene draws, recorded in extra["scene"] when randomised."""
         level = self.opts.randomize
         scene = draw_scene(level, rng(self.opts.seed, 5, key, view))
         noise = rng(self.opts.seed, 6, key, view)
@@ -193,17 +125,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     heldout_tasks: tasks training never sees; the build adds episodes of them (3 per 20 build
     episodes, the same mix) to the split `test-task` (names `task-episode<N>`).
     """
-    cameras = (camera,) if isinstance(camera, str) else tuple(dict.fromkeys(camera))
-    for c in cameras or ("",):
-        if c not in CAMERAS:
-            raise SpomError(f"unknown Meta-World camera {c!r} (known: {', '.join(CAMERAS)})")
-    heldout = (heldout_cameras,) if isinstance(heldout_cameras, str) else tuple(dict.fromkeys(heldout_cameras))
-    for c in heldout:
-        if c not in CAMERAS:
-            raise SpomError(f"unknown Meta-World camera {c!r} in --heldout-cameras (known: {', '.join(CAMERAS)})")
-        if c in cameras:
-            raise SpomError(f"--heldout-cameras {c}: also a training camera (--camera); a held-out camera is "
-                            "one training never sees")
+    cameras, heldout = check_cameras(camera, heldout_cameras, CAMERAS, "Meta-World")
     unseen = _check_tasks(heldout_tasks, "--heldout-tasks")
     if randomize not in LEVELS:
         raise SpomError(f"--randomize must be one of {', '.join(LEVELS)} (got {randomize!r})")
@@ -241,22 +163,6 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
                          "frames, randomize, held-out cameras or tasks); use another --out folder or the original options",
                          key=options) as writer:
-        plans = _plan(opts, episodes)
-        todo = [p for p in plans if not all(writer.has(n) for n in _names(p, opts))]
-        # Episodes of one task travel together, so each worker builds fewer task envs.
-        by_task = [[p for p in todo if p.task == t] for t in opts.tasks + opts.heldout_tasks]
-        units = [ps[i:i + _UNIT] for ps in by_task for i in range(0, len(ps), _UNIT)]
-        bar = tqdm(total=len(plans), initial=len(plans) - len(todo), desc="SP-MW", unit="episode",
-                   disable=None if progress else True)
-
-        def save(results):
-            for r in results:
-                if not writer.has(r["name"]):  # a kill may have left an episode without its held-out copy
-                    writer.write(r["name"], r["split"], r["instruction"], r["before"], r["after"],
-                                 r["label"], r["extra"], r["frames"])
-                if r["split"] != HELDOUT_SPLIT:
-                    bar.update()
-
-        with bar:
-            make_episodes(units, partial(_EpisodeMaker, opts), quiet_simulator, workers, save, "Meta-World")
+        write_episodes(writer, _plan(opts, episodes), opts.tasks + opts.heldout_tasks, _EpisodeMaker, opts,
+                       quiet_simulator, workers, progress, "SP-MW", "Meta-World")
     return out

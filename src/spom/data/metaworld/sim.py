@@ -6,16 +6,15 @@ from __future__ import annotations
 import importlib.util
 import os
 import warnings
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from spom.data.metaworld.scene import Scene, Staged
+from spom.data.simulated import SETTLE_STEPS, Rollout
 from spom.errors import SpomError
 
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
-SETTLE_STEPS = 10  # steps run after the first reported success before the label is read
 
 
 SIMULATOR = ("gymnasium", "metaworld", "mujoco")  # the `sim` extra (pyproject.toml)
@@ -33,27 +32,6 @@ def quiet_simulator() -> None:
     """Offscreen rendering without a display, and no gymnasium/metaworld warning noise."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     warnings.simplefilter("ignore")
-
-
-@dataclass
-class Rollout:
-    states: list  # MuJoCo integration state before the first step and after every step
-    success: list  # info["success"] after every step
-
-    @property
-    def steps(self) -> int:
-        return len(self.success)
-
-    @property
-    def succeeded(self) -> bool:
-        return bool(self.success and self.success[-1])
-
-    @property
-    def first_success(self) -> int | None:
-        return next((t for t, s in enumerate(self.success) if s), None)
-
-    def success_at(self, state_index: int) -> bool:
-        return state_index > 0 and self.success[state_index - 1]
 
 
 class TaskEnv:

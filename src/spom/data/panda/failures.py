@@ -12,16 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from spom.data.panda.sim import Rollout, TaskEnv
+from spom.data.panda.sim import TaskEnv
+from spom.data.simulated import HOLD_STEPS, Rollout, early_stop_rollout, noisy, target_shift
 
 POLICY_FAILURES = ("early_stop", "noisy_policy", "wrong_target", "dropped_object")
 DROP_TASKS = ("pick-and-place", "stack")  # tasks that carry an object in the gripper
 
-HOLD_STEPS = 20  # an early-stopped arm holds still this long, so objects settle
-STOP_FRACTION = (0.2, 0.8)  # early_stop: share of the expert's time to success that is run
-NOISE_THETA, NOISE_SIGMA = 0.05, 0.3  # Ornstein-Uhlenbeck noise: ~20-step correlation, std ~1
-NOISE_WEIGHT = 0.85  # noisy action = 15% expert + 85% noise (weaker noise is simply corrected)
-TARGET_SHIFT = (0.10, 0.20)  # wrong_target: metres the goal is displaced in x-y
 DROP_AFTER = (2, 8)  # dropped_object: steps of carrying before the gripper opens
 
 
@@ -39,8 +35,7 @@ class Actor:
         self.grab = 0.0
         self.carried, self.dropped, self.end = 0, None, None
         if mode == "wrong_target":
-            angle = rng.uniform(0, 2 * np.pi)
-            self.shift = rng.uniform(*TARGET_SHIFT) * np.array([np.cos(angle), np.sin(angle), 0])
+            self.shift = target_shift(rng)
         if mode == "dropped_object":
             self.drop_after = int(rng.integers(*DROP_AFTER))
 
@@ -65,8 +60,7 @@ class Actor:
                 self.dropped, self.end = t, t + HOLD_STEPS  # the rollout ends once objects settled
                 return self.still(1.0)
         if self.mode == "noisy_policy":
-            self.noise += -NOISE_THETA * self.noise + NOISE_SIGMA * self.rng.standard_normal(3)
-            action[:3] = (1 - NOISE_WEIGHT) * action[:3] + NOISE_WEIGHT * np.clip(self.noise, -1, 1)
+            noisy(action, self.noise, self.rng)
         return np.clip(action, -1.0, 1.0)
 
 
@@ -80,9 +74,5 @@ def degraded_rollout(env: TaskEnv, seed: int, mode: str, rng: np.random.Generato
         return run if actor.dropped is not None else None
     if mode != "early_stop":
         return env.rollout(seed, Actor(env.expert(), mode, rng))
-    # stop part of the way the expert takes on this seed
-    reference = env.rollout(seed, Actor(env.expert()))
-    if reference.first_success is None:
-        return None
-    stop = max(1, int(rng.uniform(*STOP_FRACTION) * reference.first_success))
-    return env.rollout(seed, Actor(env.expert(), mode, rng, stop), stop + HOLD_STEPS)
+    return early_stop_rollout(env, seed, rng, lambda stop: Actor(env.expert()) if stop is None
+                              else Actor(env.expert(), mode, rng, stop))

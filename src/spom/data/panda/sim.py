@@ -6,16 +6,15 @@ from __future__ import annotations
 
 import importlib.util
 import warnings
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
+from spom.data.simulated import SETTLE_STEPS, Rollout
 from spom.errors import SpomError
 
 SIMULATOR = ("pybullet", "panda_gym", "gymnasium")  # the `panda` extra (pyproject.toml)
 NO_SIMULATOR = "SP-Panda needs the simulator: pip install 'spom[panda]'"
-SETTLE_STEPS = 10  # steps run after the first reported success before the label is read
 
 # panda-gym's environment class of each task (end-effector control) and our horizon: longer
 # than panda-gym's TimeLimit (50; Stack 100), which is tuned for learning, not for a scripted
@@ -48,28 +47,6 @@ def require_simulator() -> None:
 def quiet_simulator() -> None:
     """No gymnasium / panda-gym warning noise."""
     warnings.simplefilter("ignore")
-
-
-@dataclass
-class Rollout:
-    states: list  # kinematic state (body poses, joint angles) before the first step and after every step
-    success: list  # info["is_success"] after every step
-    observations: list  # panda-gym observation dicts, same indexing as states
-
-    @property
-    def steps(self) -> int:
-        return len(self.success)
-
-    @property
-    def succeeded(self) -> bool:
-        return bool(self.success and self.success[-1])
-
-    @property
-    def first_success(self) -> int | None:
-        return next((t for t, s in enumerate(self.success) if s), None)
-
-    def success_at(self, state_index: int) -> bool:
-        return state_index > 0 and self.success[state_index - 1]
 
 
 class TaskEnv:
