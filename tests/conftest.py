@@ -119,3 +119,46 @@ def preset_file(folder, preset) -> str:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(preset.to_toml())
     return str(path)
+
+
+def interrupt_build(tmp_path, out, call: str, sig, prelude: str = "") -> None:
+    """Run `call` (a builder call writing to `out`) as a script in its own process group, so
+    SIGINT reaches its workers too, as Ctrl-C in a terminal does; send `sig` once two episode
+    folders exist; then leave what a kill in the middle of DatasetWriter.write leaves behind:
+    episodes noted as pending, a temp folder, a half-made folder. `prelude` runs at import, in
+    the workers as well (they re-import the script)."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    # Ctrl-C's handler restored first: a process started in the background by a non-interactive
+    # shell (as CI may run the suite) inherits SIGINT ignored, and would not stop at all.
+    code = (f"import signal\n{prelude}"
+            "if __name__ == '__main__':\n"
+            "    signal.signal(signal.SIGINT, signal.default_int_handler)\n"
+            f"    {call}\n")
+    script = tmp_path / "build.py"
+    script.write_text(code)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent.parent / "src"),
+                                                        os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, str(script)], start_new_session=True, env=env,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 90
+        while time.time() < deadline and proc.poll() is None:
+            if len([d for d in out.glob("*/episode*") if d.is_dir()]) >= 2:
+                break
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, sig)
+        proc.wait(timeout=30)
+    assert sig in (signal.SIGINT, signal.SIGKILL)
+    assert len(json.loads((out / "info.json").read_text())) < 8, "build ended before the signal"
+    (out / "train" / ".tmp-episode7").mkdir(parents=True, exist_ok=True)
+    (out / "test" / "episode99").mkdir(parents=True, exist_ok=True)
+    with open(out / ".spom-pending", "a") as f:
+        f.write("train/episode7\ntest/episode99\n")

@@ -3,14 +3,12 @@
 import json
 import os
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
+from conftest import interrupt_build
 
 from spom.data import read_dataset
 from spom.data.instructions import ANTONYMS, INSTRUCTIONS, swap_task
@@ -91,34 +89,8 @@ def test_card_written_with_build_options(built):
 @pytest.mark.parametrize("workers, sig", [(1, signal.SIGKILL), (2, signal.SIGINT)])
 def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, sig):
     out = tmp_path / "interrupted"
-    # Ctrl-C's handler restored first: a process started in the background by a non-interactive
-    # shell (as CI may run the suite) inherits SIGINT ignored, and would not stop at all.
-    code = ("import signal\n"
-            "from spom.data.metaworld import build_metaworld\n"
-            "if __name__ == '__main__':\n"
-            "    signal.signal(signal.SIGINT, signal.default_int_handler)\n"
-            f"    build_metaworld({str(out)!r}, workers={workers}, **{ARGS!r})\n")
-    script = tmp_path / "build.py"
-    script.write_text(code)
-    # its own process group, so SIGINT reaches the workers too, as Ctrl-C in a terminal does
-    proc = subprocess.Popen([sys.executable, str(script)], start_new_session=True,
-                            stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.time() + 90
-        while time.time() < deadline and proc.poll() is None:
-            if len([d for d in out.glob("*/episode*") if d.is_dir()]) >= 2:
-                break
-            time.sleep(0.02)
-    finally:
-        os.killpg(proc.pid, sig)
-        proc.wait(timeout=30)
-    assert len(json.loads((out / "info.json").read_text())) < 8, "build ended before the signal"
-    # What a kill in the middle of DatasetWriter.write leaves behind: the episode noted as
-    # pending, its temp folder or its half-made folder.
-    (out / "train" / ".tmp-episode7").mkdir(parents=True, exist_ok=True)
-    (out / "test" / "episode99").mkdir(parents=True, exist_ok=True)
-    with open(out / ".spom-pending", "a") as f:
-        f.write("train/episode7\ntest/episode99\n")
+    interrupt_build(tmp_path, out, f"build_metaworld({str(out)!r}, workers={workers}, **{ARGS!r})", sig,
+                    "from spom.data.metaworld import build_metaworld\n")
     build_metaworld(out, workers=1, **ARGS)
     assert files(out) == files(built)
 

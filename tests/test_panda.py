@@ -1,17 +1,15 @@
 """SP-Panda builder: real panda-gym rollouts, rendered small and short to keep the tests quick."""
 
 import json
-import os
 import shutil
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
+from conftest import interrupt_build
 
 pytest.importorskip("pybullet")
 pytest.importorskip("panda_gym")
@@ -19,7 +17,8 @@ pytest.importorskip("panda_gym")
 from spom.data import read_dataset  # noqa: E402
 from spom.data.build import rng  # noqa: E402
 from spom.data.panda import CAMERAS, DEFAULT_TASKS, FAILURE_MODES, INSTRUCTIONS, TASKS, TaskEnv, build_panda  # noqa: E402
-from spom.data.panda.builder import _Options, _plan  # noqa: E402
+from spom.data.panda.builder import _plan  # noqa: E402
+from spom.data.simulated import BuildOptions as _Options  # noqa: E402
 from spom.data.panda.failures import Actor, degraded_rollout  # noqa: E402
 from spom.data.panda.instructions import swap_candidates, swap_task  # noqa: E402
 from spom.errors import SpomError  # noqa: E402
@@ -133,38 +132,14 @@ def test_held_out_cameras_see_every_test_episode_and_nothing_else(built):
 @pytest.mark.parametrize("workers, sig", [(1, signal.SIGKILL), (2, signal.SIGINT)])
 def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, sig):
     out = tmp_path / "interrupted"
-    # Ctrl-C's handler restored first: a background process of a non-interactive shell
-    # inherits SIGINT ignored.
-    code = ("import signal, time\n"
+    slow = ("import time\n"
             "import spom.data.panda.builder as b\n"
             "make = b._EpisodeMaker.make\n"
             "def slow(self, plan):\n"  # episodes take long enough to be interrupted mid-build
             "    time.sleep(0.3)\n"
             "    return make(self, plan)\n"
-            "b._EpisodeMaker.make = slow\n"
-            "if __name__ == '__main__':\n"
-            "    signal.signal(signal.SIGINT, signal.default_int_handler)\n"
-            f"    b.build_panda({str(out)!r}, workers={workers}, **{ARGS!r})\n")
-    script = tmp_path / "build.py"
-    script.write_text(code)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent.parent / "src"),
-                                                        os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, str(script)], start_new_session=True, env=env,
-                            stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.time() + 90
-        while time.time() < deadline and proc.poll() is None:
-            if len([d for d in out.glob("*/episode*") if d.is_dir()]) >= 2:
-                break
-            time.sleep(0.02)
-    finally:
-        os.killpg(proc.pid, sig)
-        proc.wait(timeout=30)
-    assert len(json.loads((out / "info.json").read_text())) < 8, "build ended before the signal"
-    (out / "train" / ".tmp-episode7").mkdir(parents=True, exist_ok=True)
-    (out / "test" / "episode99").mkdir(parents=True, exist_ok=True)
-    with open(out / ".spom-pending", "a") as f:
-        f.write("train/episode7\ntest/episode99\n")
+            "b._EpisodeMaker.make = slow\n")
+    interrupt_build(tmp_path, out, f"b.build_panda({str(out)!r}, workers={workers}, **{ARGS!r})", sig, slow)
     build_panda(out, workers=1, **ARGS)
     assert files(out) == files(built)
 

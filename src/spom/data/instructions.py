@@ -109,9 +109,9 @@ _SIMILAR = (
 ANTONYM_SHARE = 0.75
 
 
-def paraphrase(task: str, rng: np.random.Generator) -> str:
-    """One of the task's sentences, picked by rng."""
-    options = INSTRUCTIONS[task]
+def paraphrase(task: str, rng: np.random.Generator, sentences: dict | None = None) -> str:
+    """One of the task's sentences (in `sentences`, default Meta-World's), picked by rng."""
+    options = (sentences or INSTRUCTIONS)[task]
     return options[int(rng.integers(len(options)))]
 
 

@@ -54,6 +54,18 @@ def early_stop_rollout(env, seed: int, rng: np.random.Generator, actor: Callable
     return env.rollout(seed, actor(stop), stop + HOLD_STEPS)
 
 
+@dataclass(frozen=True)
+class BuildOptions:
+    """What every simulator build is a function of (a platform's own options extend it)."""
+
+    seed: int
+    tasks: tuple
+    cameras: tuple  # each episode is seen from one of them (balanced, seeded)
+    size: int
+    frames: int
+    heldout_cameras: tuple = ()  # each test episode also seen from one of them: split test-camera
+
+
 @dataclass
 class Rollout:
     states: list  # simulator state before the first step and after every step

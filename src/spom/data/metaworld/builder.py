@@ -16,7 +16,7 @@ from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
 from spom.data.metaworld.scene import LEVELS, camera_effects, draw_scene
 from spom.data.metaworld.sim import CAMERAS, TaskEnv, quiet_simulator, require_simulator
-from spom.data.simulated import EpisodeMaker, check_cameras, write_episodes
+from spom.data.simulated import BuildOptions, EpisodeMaker, check_cameras, write_episodes
 from spom.errors import SpomError
 
 # Experts that succeed reliably (≥ 18/20 seeds, success flag stable once reached; checked with
@@ -37,17 +37,9 @@ RECIPE_VERSION = 2  # bumped when the same options would plan different episodes
 
 
 @dataclass(frozen=True)
-class _Options:
-    seed: int
-    tasks: tuple
-    cameras: tuple  # each episode is seen from one of them (balanced, seeded)
-    size: int
-    frames: int
+class _Options(BuildOptions):
     randomize: str = "none"  # scene.LEVELS
-    heldout_cameras: tuple = ()  # each test episode also seen from one of them: split test-camera
     heldout_tasks: tuple = ()  # tasks training never sees, episodes of them in split test-task
-
-
 
 
 def _plan(opts: _Options, episodes: int) -> list[Plan]:

@@ -9,14 +9,14 @@ so parallel workers and resumed builds give the same bytes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 from spom.data.build import MAX_EPISODES, Plan, check_int, plan_episodes, previous_build, resumable_build, rng
 from spom.data.panda.failures import DROP_TASKS, Actor, degraded_rollout, modes_for
-from spom.data.panda.instructions import paraphrase, swap_task
+from spom.data.instructions import paraphrase
+from spom.data.panda.instructions import INSTRUCTIONS, swap_task
 from spom.data.panda.sim import CAMERAS, TASKS, TaskEnv, quiet_simulator, require_simulator
-from spom.data.simulated import EpisodeMaker, check_cameras, write_episodes
+from spom.data.simulated import BuildOptions, EpisodeMaker, check_cameras, write_episodes
 from spom.errors import SpomError
 
 # Tasks whose scripted expert succeeds on >= 15 of 20 seeds (docs/data.md, SP-Panda).
@@ -25,21 +25,11 @@ DEFAULT_CAMERA = "front"
 RECIPE_VERSION = 1  # bumped when the same options would plan or make different episodes
 
 
-@dataclass(frozen=True)
-class _Options:
-    seed: int
-    tasks: tuple
-    cameras: tuple  # each episode is seen from one of them (balanced, seeded)
-    size: int
-    frames: int
-    heldout_cameras: tuple = ()  # each test episode also seen from one of them: split test-camera
-
-
-def _plan(opts: _Options, episodes: int) -> list[Plan]:
+def _plan(opts: BuildOptions, episodes: int) -> list[Plan]:
     return plan_episodes(opts.seed, episodes, opts.tasks, opts.cameras)
 
 
-def planned_mode(opts: _Options, plan: Plan) -> str:
+def planned_mode(opts: BuildOptions, plan: Plan) -> str:
     """The failure mode a plan's kind stands for: on the tasks that carry a cube, half the
     wrong_target plans (seeded per episode) drop it instead."""
     if plan.kind == "wrong_target" and plan.task in DROP_TASKS and rng(opts.seed, 8, plan.index).random() < 0.5:
@@ -70,7 +60,7 @@ class _EpisodeMaker(EpisodeMaker):
         return swap_task(task, self.opts.tasks, words)
 
     def sentence(self, task: str, words) -> str:
-        return paraphrase(task, words)
+        return paraphrase(task, words, INSTRUCTIONS)
 
     def render(self, env: TaskEnv, states: list, camera: str, key: int, view: int, extra: dict) -> list:
         return [env.render(s, camera) for s in states]
@@ -106,7 +96,7 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
     field `of_episode`).
     """
     cameras, heldout = check_cameras(camera, heldout_cameras, CAMERAS, "SP-Panda")
-    opts = _Options(seed=check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
+    opts = BuildOptions(seed=check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
                     size=check_int("size", size, 16, 4096), frames=check_int("frames", frames, 2, 1000),
                     heldout_cameras=heldout)
     check_int("episodes", episodes, 0, MAX_EPISODES)

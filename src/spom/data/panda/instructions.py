@@ -36,12 +36,6 @@ _TRUE_OF = {
 }
 
 
-def paraphrase(task: str, rng: np.random.Generator) -> str:
-    """One of the task's sentences, picked by rng."""
-    options = INSTRUCTIONS[task]
-    return options[int(rng.integers(len(options)))]
-
-
 def swap_candidates(task: str, pool=None) -> list[str]:
     """The tasks whose instructions are false of any `task` episode: from `pool` (the build's
     tasks) where it has some, else from all tasks."""
