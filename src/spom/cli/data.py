@@ -1,4 +1,4 @@
-"""`spom data metaworld | panda | rt1 | lerobot | mix | import`: build success-prediction datasets (spom.data)."""
+"""`spom data metaworld | panda | rt1 | lerobot | mix | augment | import`: build success-prediction datasets (spom.data)."""
 
 from __future__ import annotations
 
@@ -78,6 +78,14 @@ def register(sub) -> None:
     mx.add_argument("--link", action="store_true", help="symlink images instead of copying")
     mx.set_defaults(func=mix)
 
+    au = data.add_parser("augment", help="K augmented views of every training episode, as episodes (features cached once)")
+    au.add_argument("source", metavar="DATASET", help="dataset folder")
+    au.add_argument("--out", required=True, help=OUT_HELP)
+    au.add_argument("--views", type=int, default=2, help="augmented views per training episode" + D)
+    au.add_argument("--seed", type=int, default=0, help="seed of every draw: same seed, same files" + D)
+    au.add_argument("--link", action="store_true", help="symlink the source's images instead of copying")
+    au.set_defaults(func=augment)
+
     im = data.add_parser("import", help="your own data from a CSV / JSON-lines manifest")
     im.add_argument("--manifest", required=True,
                     help="a .csv or .jsonl with columns instruction, before, after and optionally label, "
@@ -149,6 +157,12 @@ def mix(a) -> None:
     from spom.data.mix import mix_datasets
 
     _wrote(mix_datasets(a.sources, a.out, test_platform=a.test_platform, link=a.link))
+
+
+def augment(a) -> None:
+    from spom.data.augment import augment_dataset
+
+    _wrote(augment_dataset(a.source, a.out, views=a.views, seed=a.seed, link=a.link))
 
 
 def manifest(a) -> None:
