@@ -109,7 +109,7 @@ class Slide(Push):
             if np.linalg.norm(vel) < 0.02 and dist > 0.03:
                 self.released = False  # stopped short: push again
             else:
-                return _move(ee, np.r_[ee[:2] - 0.0, 0.1])  # back off upwards
+                return _move(ee, np.r_[ee[:2], 0.1])  # back off upwards
         return super().__call__(obs, t)
 
     def push_step(self, obs: dict, dist: float) -> float:
@@ -131,7 +131,7 @@ class PickAndPlace:
             if np.linalg.norm(ee[:2] - obj[:2]) < 0.01 and ee[2] < obj[2] + GRASP_LIFT + 0.02:
                 self.phase = "descend"
             else:
-                return np.r_[_move(ee, above if np.linalg.norm(ee[:2] - obj[:2]) > 0.01 else above), 1.0]
+                return np.r_[_move(ee, above), 1.0]
         if self.phase == "descend":
             if np.linalg.norm(ee - obj) < 0.01:
                 self.phase, self.closing = "close", 0
