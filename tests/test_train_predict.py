@@ -192,7 +192,8 @@ def test_the_grounding_objective_pairs_true_successes_with_swapped_instructions(
     train, valid = tables["train"], tables["valid"]
     tasks = [e.task for e in ds.split("train")]
     candidates = swap_candidates(train, tasks)
-    on = dataclasses.replace(preset.train, grounding_margin=4.0)
+    on, off = preset.train, dataclasses.replace(preset.train, grounding_margin=0.0)  # the offline default: on
+    assert on.grounding_margin == 1.0
     for (idx, instr), target, pairs in epoch_batches(train, on, np.random.default_rng(0), candidates):
         n = len(target)
         assert len(idx) == n + len(pairs) and bool((target[pairs] == 1).all())
@@ -204,6 +205,6 @@ def test_the_grounding_objective_pairs_true_successes_with_swapped_instructions(
         rows = torch.tensor([i for i, e in enumerate(ds.split("valid")) if e.failure_mode == "instruction_swap"])
         return float((predict_logits(model, valid, rows=rows).argmax(1) == 0).float().mean())
 
-    assert swapped_validation_accuracy(on) > swapped_validation_accuracy(preset.train)
+    assert swapped_validation_accuracy(on) > swapped_validation_accuracy(off)
     with pytest.raises(SpomError, match="train.grounding_margin"):
         dataclasses.replace(preset.train, grounding_margin=-1.0)

@@ -44,7 +44,7 @@ class TrainConfig:
     # candidates (antonym / nearest other task), and its logit margin s = z_success - z_failure
     # must exceed the swapped one's by grounding_margin (hinge, weight grounding_weight), on top
     # of the cross-entropy. 0: off.
-    grounding_margin: float = 0.0
+    grounding_margin: float = 1.0
     grounding_weight: float = 1.0
     seed: int = 0
     # Image backbones fine-tuned end to end with the decoder (the paper's unfrozen table; no
