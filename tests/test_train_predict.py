@@ -208,3 +208,33 @@ def test_the_grounding_objective_pairs_true_successes_with_swapped_instructions(
     assert swapped_validation_accuracy(on) > swapped_validation_accuracy(off)
     with pytest.raises(SpomError, match="train.grounding_margin"):
         dataclasses.replace(preset.train, grounding_margin=-1.0)
+
+
+def test_compare_pairs_two_sets_of_checkpoints_seed_by_seed(trained_run, synthetic_dataset, tmp_path, capsys):
+    """spom compare's accuracies are spom eval's, and its McNemar counts the episodes one side
+    gets right and the other wrong."""
+    import json
+
+    from conftest import run
+
+    a, b = trained_run / "seed0" / "checkpoint", trained_run / "seed1" / "checkpoint"
+    code, out, err = run(capsys, "compare", "--a", a, "--b", b, "--data", synthetic_dataset, "--splits", "test,valid",
+                         "--report", tmp_path / "cmp.json", "--cache", tmp_path / "c")
+    assert code == 0, err
+    report = json.loads((tmp_path / "cmp.json").read_text())
+    for split in ("test", "valid"):
+        entry = report["splits"][split]
+        for side, ck in (("a", a), ("b", b)):
+            assert run(capsys, "eval", "--checkpoint", ck, "--data", synthetic_dataset, "--split", split,
+                       "--report", tmp_path / f"{side}{split}.json", "--cache", tmp_path / "c")[0] == 0
+            single = json.loads((tmp_path / f"{side}{split}.json").read_text())
+            assert entry[side]["accuracy"]["mean"] == pytest.approx(single["accuracy"])
+        m = entry["mcnemar"]
+        assert entry["a"]["accuracy"]["mean"] - entry["b"]["accuracy"]["mean"] == \
+            pytest.approx((m["only_a_correct"] - m["only_b_correct"]) / entry["n"])
+        assert f"{split}, {entry['n']} episodes" in out
+    code, _, err = run(capsys, "compare", "--a", a, b, "--b", b, "--data", synthetic_dataset, "--report", tmp_path / "x.json")
+    assert code == 2 and "paired seed by seed" in err and not (tmp_path / "x.json").exists()
+    code, _, err = run(capsys, "compare", "--a", a, "--b", b, "--data", synthetic_dataset, "--splits", "test-task",
+                       "--report", tmp_path / "x.json")
+    assert code == 2 and "test-task" in err
