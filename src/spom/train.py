@@ -246,11 +246,25 @@ def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generato
     return out
 
 
-def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: TrainConfig,
+                   of: int | None = None) -> torch.Tensor:
     """The hinge on the success margins of each true success (row pairs[k]) and of itself
-    asked with a swapped instruction (row n + k)."""
+    asked with a swapped instruction (row n + k): their mean, or with `of` (a process's share of
+    a batch's pairs) their sum over all `of` pairs of the batch."""
     s = (logits[:, 1] - logits[:, 0]).float()
-    return cfg.grounding_weight * F.relu(cfg.grounding_margin - (s[pairs] - s[n:])).mean()
+    hinge = F.relu(cfg.grounding_margin - (s[pairs] - s[n:]))
+    return cfg.grounding_weight * (hinge.mean() if of is None else hinge.sum() / of)
+
+
+def _process_share(batch, group):
+    """This process's part of an epoch_batches batch: its contiguous slice of the batch's rows,
+    then the pair rows of the successes in it (renumbered into the slice)."""
+    (idx, instr), target, pairs = batch
+    n = len(target)
+    mine = group.share(n)
+    keep = torch.tensor([k for k, p in enumerate(pairs.tolist()) if mine.start <= p < mine.stop], dtype=torch.long)
+    rows = torch.cat([torch.arange(n)[mine], n + keep])
+    return (idx[rows], instr[rows]), (target, mine), (pairs[keep] - mine.start, len(pairs))
 
 
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
@@ -277,9 +291,6 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     s = cfg.swap_augment
     counts = torch.tensor([n_neg + s * n_pos, (1 - s) * n_pos]).clamp(min=1.0)
     weights = (counts.sum() / counts).to(device)
-    if group is not None and cfg.grounding_margin > 0:
-        raise SpomError("train.grounding_margin: not supported when several processes train one model; "
-                        "train in one process or set it to 0")
     candidates = swap_candidates(train, train_tasks) if cfg.swap_augment > 0 or cfg.grounding_margin > 0 else None
     best = {"valid_accuracy": -1.0, "epoch": -1}
     best_state = None
@@ -292,8 +303,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
         # The next batch's features are read (from the feature store: disk) while this one trains.
         batches = epoch_batches(train, cfg, rng, candidates)
         if group is not None:  # this process's slice of each batch (every slice non-empty)
-            batches = [((idx[group.share(len(idx))], instr[group.share(len(idx))]), (target, group.share(len(idx))), pairs)
-                       for (idx, instr), target, pairs in batches if len(idx) >= group.world]
+            batches = [_process_share(b, group) for b in batches if len(b[1]) >= group.world]
         for ((idx, _), target, pairs), inputs in prefetched(batches, lambda b: train.batch(*b[0])):
             with autocast(device, precision):
                 logits = model(*on_device(inputs, device))
@@ -302,10 +312,13 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
                     loss = F.cross_entropy(logits[:n].float(), target.to(device), weight=weights)
                     if len(pairs):
                         loss = loss + grounding_loss(logits, n, pairs.to(device), cfg)
-                else:  # the whole batch's weighted mean: this slice's weighted sum over all weights
+                else:  # the whole batch's loss: this slice's weighted sum over all weights, its pairs' over all pairs
                     whole, mine = target[0].to(device), target[1]
-                    loss = F.cross_entropy(logits.float(), whole[mine], weight=weights, reduction="sum") \
+                    m = mine.stop - mine.start
+                    loss = F.cross_entropy(logits[:m].float(), whole[mine], weight=weights, reduction="sum") \
                         / weights[whole].sum()
+                    if pairs[1]:
+                        loss = loss + grounding_loss(logits, m, pairs[0].to(device), cfg, of=pairs[1])
             optimiser_step(model, opt, scaler, loss, group)
             total += loss.item() * (len(target) if group is None else len(target[0]))
         if group is not None:
