@@ -66,6 +66,13 @@ class BuildOptions:
     heldout_cameras: tuple = ()  # each test episode also seen from one of them: split test-camera
 
 
+    def record(self, recipe: int) -> dict:
+        """The options every simulator build records in card.json (a platform adds its own)."""
+        return {"recipe": recipe, "tasks": list(self.tasks),
+                "camera": self.cameras[0] if len(self.cameras) == 1 else list(self.cameras),
+                "size": self.size, "seed": self.seed, "frames": self.frames}
+
+
 @dataclass
 class Rollout:
     states: list  # simulator state before the first step and after every step

@@ -132,9 +132,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     check_int("workers", workers, 1)
     require_simulator()  # before the output folder is made or any worker started
     out = Path(out)
-    build_options = {"recipe": RECIPE_VERSION, "tasks": list(opts.tasks),
-                     "camera": cameras[0] if len(cameras) == 1 else list(cameras),
-                     "size": opts.size, "seed": opts.seed, "frames": opts.frames,
+    build_options = {**opts.record(RECIPE_VERSION),
                      # recorded where not the default, so builds made before these options still extend
                      **({"randomize": randomize} if randomize != "none" else {}),
                      **({"heldout_cameras": list(heldout)} if heldout else {}),

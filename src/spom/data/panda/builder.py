@@ -103,10 +103,7 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
     check_int("workers", workers, 1)
     require_simulator()  # before the output folder is made or any worker started
     out = Path(out)
-    build_options = {"recipe": RECIPE_VERSION, "tasks": list(opts.tasks),
-                     "camera": cameras[0] if len(cameras) == 1 else list(cameras),
-                     "size": opts.size, "seed": opts.seed, "frames": opts.frames,
-                     "heldout_cameras": list(heldout)}
+    build_options = {**opts.record(RECIPE_VERSION), "heldout_cameras": list(heldout)}
     previous = previous_build(out) or {}
     card = {"name": "SP-Panda", "source": "panda-gym",
             "build": {"episodes": max(episodes, previous.get("episodes", 0)), **build_options}}
