@@ -188,6 +188,25 @@ def test_a_randomised_build_draws_a_scene_per_episode_shared_by_its_images(rando
     assert card["build"]["randomize"] == "full" and card["build"]["heldout_cameras"] == ["corner2", "corner3"]
 
 
+def test_a_build_with_held_out_tasks_has_the_same_other_episodes(built, tmp_path):
+    """Held-out tasks add episodes and change none: no training instruction is one of theirs."""
+    grown = build_metaworld(tmp_path / "with", workers=1, **{**ARGS, "heldout_tasks": ["sweep", "button-press"]})
+    ours = {k: v for k, v in files(grown).items() if k.startswith(("train/", "valid/", "test/"))}
+    assert ours == {k: v for k, v in files(built).items() if k.startswith(("train/", "valid/", "test/"))}
+    info, plain = json.loads((grown / "info.json").read_text()), json.loads((built / "info.json").read_text())
+    assert {k: v for k, v in info.items() if k in plain} == plain
+    unseen = {s for t in ("sweep", "button-press") for s in INSTRUCTIONS[t]}
+    assert not {e["description"] for k, e in info.items() if not k.startswith("task-")} & unseen
+    # nor would any swap draw one (tasks without an antonym swap into the pool of the build's tasks)
+    from spom.data.build import rng
+    from spom.data.metaworld.builder import _EpisodeMaker
+
+    opts = _Options(seed=0, tasks=("hammer", "basketball", "dial-turn"), cameras=("corner",), size=64, frames=4,
+                    heldout_tasks=("sweep", "button-press"))
+    swaps = {_EpisodeMaker(opts).swapped_task("hammer", rng(i)) for i in range(200)}
+    assert swaps == {"basketball", "dial-turn"}
+
+
 def test_held_out_tasks_are_episodes_training_never_sees(randomised):
     ds = read_dataset(randomised, strict=True)
     unseen = ds.split("test-task")

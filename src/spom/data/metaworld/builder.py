@@ -68,7 +68,9 @@ class _EpisodeMaker(EpisodeMaker):
         return degraded_rollout(env, seed, mode, rng(seed, 1))
 
     def swapped_task(self, task: str, words) -> str:
-        return swap_task(task, self.opts.tasks + self.opts.heldout_tasks, words)
+        # From the build's tasks only: a held-out task's sentence as a training negative would
+        # teach that its sentences are failures (and change the episodes a build without it has).
+        return swap_task(task, self.opts.tasks, words)
 
     def sentence(self, task: str, words) -> str:
         return paraphrase(task, words)
