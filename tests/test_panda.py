@@ -214,3 +214,25 @@ def test_cli_builds_and_reports_bad_task(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pussh" in err[0]
     assert not (tmp_path / "bad").exists()
+
+
+def test_an_episode_does_not_depend_on_the_episodes_simulated_before_it():
+    """Seed 39's pick-and-place episode 5 came out otherwise after episode 0 in the same
+    simulation (PyBullet's restored state kept something of the grasp before it); each episode
+    now gets its own simulation, so a resumed build makes the bytes of an uninterrupted one."""
+    from spom.data.panda.builder import _EpisodeMaker
+    from spom.data.panda.sim import quiet_simulator
+
+    quiet_simulator()
+    opts = _Options(seed=39, tasks=("reach", "pick-and-place"), cameras=("front",), size=64, frames=4)
+    plans = {p.index: p for p in _plan(opts, 8)}
+    assert plans[0].task == plans[5].task == "pick-and-place"
+
+    def after(history):
+        maker = _EpisodeMaker(opts)
+        try:
+            return [np.asarray(maker.make(plans[i])[0]["after"]) for i in history][-1]
+        finally:
+            maker.close()
+
+    assert np.array_equal(after([5]), after([0, 5]))

@@ -46,6 +46,14 @@ class _EpisodeMaker(EpisodeMaker):
     def new_env(self, task: str) -> TaskEnv:
         return TaskEnv(task, self.opts.size)
 
+    def make(self, plan: Plan) -> list[dict]:
+        # A new simulation per episode (0.06-0.2 s): restoring PyBullet's saved state still lets a
+        # grasp depend on the episodes simulated before it in the process (measured: a resumed
+        # build's pick-and-place episode differed), and an episode must be a function of its plan.
+        if plan.task in self.envs:
+            self.envs.pop(plan.task).close()
+        return super().make(plan)
+
     def expert(self, env: TaskEnv) -> Actor:
         return Actor(env.expert())
 
