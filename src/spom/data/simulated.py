@@ -116,6 +116,26 @@ def check_cameras(camera, heldout_cameras, known, platform: str) -> tuple[tuple,
     return cameras, heldout
 
 
+def check_tasks(tasks, default, known, platform: str, option: str = "--tasks", name=lambda t: t) -> tuple:
+    """The tasks asked for (None: `default`; a string: comma- or space-separated), each
+    name(t) in `known`, without repeats; an unknown one is a SpomError naming it and the option."""
+    if tasks is None:
+        return tuple(default)
+    if isinstance(tasks, str):
+        tasks = tasks.replace(",", " ").split()
+    names = []
+    for t in tasks:
+        n = name(t)
+        if n not in known:
+            raise SpomError(f"unknown or unsupported {platform} task {t!r} in {option} "
+                            f"(supported: {', '.join(sorted(known))})")
+        if n not in names:
+            names.append(n)
+    if not names and option == "--tasks":
+        raise SpomError(f"no {platform} tasks given")
+    return tuple(names)
+
+
 class EpisodeMaker:
     """Runs and renders planned episodes; keeps one env per task. `opts` has at least seed,
     tasks, frames and heldout_cameras; subclasses give the platform's hooks below."""

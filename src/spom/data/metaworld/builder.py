@@ -16,7 +16,7 @@ from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
 from spom.data.metaworld.scene import LEVELS, camera_effects, draw_scene
 from spom.data.metaworld.sim import CAMERAS, TaskEnv, quiet_simulator, require_simulator
-from spom.data.simulated import BuildOptions, EpisodeMaker, check_cameras, write_episodes
+from spom.data.simulated import BuildOptions, EpisodeMaker, check_cameras, check_tasks, write_episodes
 from spom.errors import SpomError
 
 # Experts that succeed reliably (≥ 18/20 seeds, success flag stable once reached; checked with
@@ -85,22 +85,8 @@ class _EpisodeMaker(EpisodeMaker):
         return [camera_effects(env.render(s, camera, scene), scene, noise) for s in states]
 
 
-def _check_tasks(tasks, option: str = "--tasks") -> tuple:
-    if tasks is None:
-        return tuple(DEFAULT_TASKS)
-    if isinstance(tasks, str):
-        tasks = tasks.replace(",", " ").split()
-    names = []
-    for t in tasks:
-        name = t[:-3] if t.endswith("-v3") else t
-        if name not in INSTRUCTIONS:
-            raise SpomError(f"unknown or unsupported Meta-World task {t!r} in {option} "
-                            f"(supported: {', '.join(sorted(INSTRUCTIONS))})")
-        if name not in names:
-            names.append(name)
-    if not names and option == "--tasks":
-        raise SpomError("no Meta-World tasks given")
-    return tuple(names)
+def _strip_v3(task: str) -> str:
+    return task[:-3] if task.endswith("-v3") else task
 
 
 def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str] = "corner",
@@ -120,10 +106,11 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     episodes, the same mix) to the split `test-task` (names `task-episode<N>`).
     """
     cameras, heldout = check_cameras(camera, heldout_cameras, CAMERAS, "Meta-World")
-    unseen = _check_tasks(heldout_tasks, "--heldout-tasks")
+    unseen = check_tasks(heldout_tasks, (), INSTRUCTIONS, "Meta-World", "--heldout-tasks", _strip_v3)
     if randomize not in LEVELS:
         raise SpomError(f"--randomize must be one of {', '.join(LEVELS)} (got {randomize!r})")
-    opts = _Options(seed=check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
+    tasks = check_tasks(tasks, DEFAULT_TASKS, INSTRUCTIONS, "Meta-World", name=_strip_v3)
+    opts = _Options(seed=check_int("seed", seed, 0), tasks=tasks, cameras=cameras,
                     size=check_int("size", size, 16, 4096),
                     frames=check_int("frames", frames, 2, 1000), randomize=randomize, heldout_cameras=heldout,
                     heldout_tasks=unseen)

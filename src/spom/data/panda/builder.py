@@ -16,7 +16,7 @@ from spom.data.panda.failures import DROP_TASKS, Actor, degraded_rollout, modes_
 from spom.data.instructions import paraphrase
 from spom.data.panda.instructions import INSTRUCTIONS, swap_task
 from spom.data.panda.sim import CAMERAS, TASKS, TaskEnv, quiet_simulator, require_simulator
-from spom.data.simulated import BuildOptions, EpisodeMaker, check_cameras, write_episodes
+from spom.data.simulated import BuildOptions, EpisodeMaker, check_cameras, check_tasks, write_episodes
 from spom.errors import SpomError
 
 # Tasks whose scripted expert succeeds on >= 15 of 20 seeds (docs/data.md, SP-Panda).
@@ -74,22 +74,6 @@ class _EpisodeMaker(EpisodeMaker):
         return [env.render(s, camera) for s in states]
 
 
-def _check_tasks(tasks) -> tuple:
-    if tasks is None:
-        return tuple(DEFAULT_TASKS)
-    if isinstance(tasks, str):
-        tasks = tasks.replace(",", " ").split()
-    names = []
-    for t in tasks:
-        if t not in TASKS:
-            raise SpomError(f"unknown or unsupported panda-gym task {t!r} (supported: {', '.join(TASKS)})")
-        if t not in names:
-            names.append(t)
-    if not names:
-        raise SpomError("no panda-gym tasks given")
-    return tuple(names)
-
-
 def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = DEFAULT_CAMERA,
                 size: int = 224, seed: int = 0, workers: int = 2, frames: int = 16,
                 progress: bool = True, heldout_cameras=()) -> Path:
@@ -104,7 +88,7 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
     field `of_episode`).
     """
     cameras, heldout = check_cameras(camera, heldout_cameras, CAMERAS, "SP-Panda")
-    opts = BuildOptions(seed=check_int("seed", seed, 0), tasks=_check_tasks(tasks), cameras=cameras,
+    opts = BuildOptions(seed=check_int("seed", seed, 0), tasks=check_tasks(tasks, DEFAULT_TASKS, TASKS, "panda-gym"), cameras=cameras,
                     size=check_int("size", size, 16, 4096), frames=check_int("frames", frames, 2, 1000),
                     heldout_cameras=heldout)
     check_int("episodes", episodes, 0, MAX_EPISODES)
