@@ -271,7 +271,11 @@ def test_a_randomised_build_is_deterministic_and_resumes(randomised, tmp_path):
                                          ({"heldout_cameras": ["side"]}, "side"),
                                          ({"randomize": "heavy"}, "--randomize"),
                                          ({"heldout_tasks": ["drawer-open"]}, "also a training task"),
-                                         ({"heldout_tasks": ["sweeep"]}, "sweeep.*--heldout-tasks")])
+                                         ({"heldout_tasks": ["sweeep"]}, "sweeep.*--heldout-tasks"),
+                                         ({"extra_cameras": ["corner"]}, "--extra-cameras corner: already a --camera"),
+                                         ({"extra_cameras": ["corner4"], "heldout_cameras": ["corner4"]},
+                                          "--heldout-cameras corner4: also a training camera"),
+                                         ({"extra_cameras": ["cornr4"]}, "cornr4.*--extra-cameras")])
 def test_bad_scene_options_are_named(tmp_path, kwargs, bad):
     with pytest.raises(SpomError, match=bad):
         build_metaworld(tmp_path / "x", episodes=2, progress=False, **kwargs)
@@ -293,3 +297,33 @@ def test_held_out_cameras_and_tasks_can_be_added_to_a_build_made_without_them(bu
         build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner2"], "heldout_tasks": ["sweep"]})
     with pytest.raises(SpomError, match="another build"):
         build_metaworld(out, workers=1, **{**ARGS, "heldout_cameras": ["corner3"], "heldout_tasks": ["button-press"]})
+
+
+def test_extra_cameras_add_training_views_of_the_same_rollouts(built, tmp_path):
+    """Each training episode seen again from each extra camera: its label, instruction and
+    rollout, another viewpoint; validation and test stay as they were. Added to a build made
+    without them, they give the bytes a build made with them gives."""
+    import shutil
+
+    out = tmp_path / "grown"
+    shutil.copytree(built, out)
+    grown = build_metaworld(out, workers=1, **{**ARGS, "extra_cameras": ["corner4", "topview"]})
+    ds, plain = read_dataset(grown, strict=True), read_dataset(built)
+    train = plain.split("train")
+    views = {e.id: e for e in ds.split("train")}
+    assert len(views) == 3 * len(train)
+    for e in train:
+        for camera in ("corner4", "topview"):
+            v = views[f"{e.id}-{camera}"]
+            assert (v.label, v.instruction, v.extra["seed"]) == (e.label, e.instruction, e.extra["seed"])
+            assert v.extra["camera"] == camera and v.extra["of_episode"] == e.id and not v.frames
+            ours, theirs = np.asarray(Image.open(v.after), dtype=float), np.asarray(Image.open(e.after), dtype=float)
+            assert np.abs(ours - theirs).mean() > 10  # another viewpoint
+    assert {k: v for k, v in files(grown).items() if k.startswith(("valid/", "test/"))} == \
+        {k: v for k, v in files(built).items() if k.startswith(("valid/", "test/"))}
+    assert json.loads((grown / "card.json").read_text())["build"]["extra_cameras"] == ["corner4", "topview"]
+    assert files(build_metaworld(tmp_path / "fresh", workers=2, **{**ARGS, "extra_cameras": ["corner4", "topview"]})) \
+        == files(grown)
+    for other in ([], ["corner4"]):  # once there, neither dropped nor changed by a rerun
+        with pytest.raises(SpomError, match="another build"):
+            build_metaworld(out, workers=1, **{**ARGS, "extra_cameras": other})

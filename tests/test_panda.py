@@ -167,6 +167,7 @@ def test_rebuilding_with_other_options_is_refused(built, change):
                                          ({"camera": "corner4"}, "corner4"),
                                          ({"heldout_cameras": ["front"]}, "also a training camera"),
                                          ({"heldout_cameras": ["back"]}, "back"),
+                                         ({"extra_cameras": ["left"], "heldout_cameras": ["left"]}, "--heldout-cameras left: also a training"),
                                          ({"frames": 1}, "--frames"), ({"size": 8}, "--size"),
                                          ({"episodes": -1}, "--episodes"), ({"workers": 0}, "--workers"),
                                          ({"seed": 1.5}, "--seed")])
@@ -236,3 +237,16 @@ def test_an_episode_does_not_depend_on_the_episodes_simulated_before_it():
             maker.close()
 
     assert np.array_equal(after([5]), after([0, 5]))
+
+
+def test_extra_cameras_add_training_views_of_the_same_rollouts(built, tmp_path):
+    grown = build_panda(tmp_path / "views", workers=1, **{**ARGS, "extra_cameras": ["top"]})
+    ds, plain = read_dataset(grown, strict=True), read_dataset(built)
+    views = {e.id: e for e in ds.split("train")}
+    assert len(views) == 2 * len(plain.split("train")) > 0
+    for e in plain.split("train"):
+        v = views[f"{e.id}-top"]
+        assert (v.label, v.instruction, v.extra["seed"], v.extra["camera"]) == (e.label, e.instruction, e.extra["seed"], "top")
+        assert np.abs(np.asarray(Image.open(v.before), float) - np.asarray(Image.open(e.before), float)).mean() > 10
+    assert {k: v for k, v in files(grown).items() if not k.startswith("train/") and k.endswith(".jpg")} == \
+        {k: v for k, v in files(built).items() if not k.startswith("train/") and k.endswith(".jpg")}

@@ -23,6 +23,9 @@ def register(sub) -> None:
     mw.add_argument("--heldout-cameras", nargs="*", default=[], metavar="CAMERA",
                     help="also write every test episode seen from one of these cameras (never a training one) "
                          "to the split test-camera, e.g. corner2 corner3 (default: none)")
+    mw.add_argument("--extra-cameras", nargs="*", default=[], metavar="CAMERA",
+                    help="also write every training episode seen from each of these cameras, as more training "
+                         "episodes: more viewpoints from the same rollouts, e.g. corner4 topview (default: none)")
     mw.add_argument("--heldout-tasks", nargs="*", default=[], metavar="TASK",
                     help="tasks training never sees: the build adds episodes of them (3 per 20) to the split "
                          "test-task, e.g. plate-slide-side plate-slide-back-side button-press sweep pick-out-of-hole "
@@ -50,6 +53,9 @@ def register(sub) -> None:
     pa.add_argument("--heldout-cameras", nargs="*", default=[], metavar="CAMERA",
                     help="also write every test episode seen from one of these cameras (never a training one) "
                          "to the split test-camera, e.g. side left (default: none)")
+    pa.add_argument("--extra-cameras", nargs="*", default=[], metavar="CAMERA",
+                    help="also write every training episode seen from each of these cameras, as more training "
+                         "episodes: more viewpoints from the same rollouts, e.g. corner top (default: none)")
     pa.add_argument("--size", type=int, default=224, help="image width and height in pixels" + D)
     pa.add_argument("--seed", type=int, default=0, help="seed of every choice: same seed, same files" + D)
     pa.add_argument("--workers", type=int, default=2, help="parallel simulator processes" + D)
@@ -128,14 +134,16 @@ def metaworld(a) -> None:
 
     _wrote(build_metaworld(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size,
                            seed=a.seed, workers=a.workers, frames=a.frames, randomize=a.randomize,
-                           heldout_cameras=a.heldout_cameras, heldout_tasks=a.heldout_tasks))
+                           heldout_cameras=a.heldout_cameras, heldout_tasks=a.heldout_tasks,
+                           extra_cameras=a.extra_cameras))
 
 
 def panda(a) -> None:
     from spom.data.panda import build_panda
 
     _wrote(build_panda(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size, seed=a.seed,
-                       workers=a.workers, frames=a.frames, heldout_cameras=a.heldout_cameras))
+                       workers=a.workers, frames=a.frames, heldout_cameras=a.heldout_cameras,
+                       extra_cameras=a.extra_cameras))
 
 
 def rt1(a) -> None:

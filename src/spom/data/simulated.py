@@ -64,13 +64,15 @@ class BuildOptions:
     size: int
     frames: int
     heldout_cameras: tuple = ()  # each test episode also seen from one of them: split test-camera
-
+    extra_cameras: tuple = ()  # each training episode also seen from each of them, as more training episodes
 
     def record(self, recipe: int) -> dict:
         """The options every simulator build records in card.json (a platform adds its own)."""
         return {"recipe": recipe, "tasks": list(self.tasks),
                 "camera": self.cameras[0] if len(self.cameras) == 1 else list(self.cameras),
-                "size": self.size, "seed": self.seed, "frames": self.frames}
+                "size": self.size, "seed": self.seed, "frames": self.frames,
+                # recorded where given, so builds made before the option still extend
+                **({"extra_cameras": list(self.extra_cameras)} if self.extra_cameras else {})}
 
 
 @dataclass
@@ -95,25 +97,35 @@ class Rollout:
         return state_index > 0 and self.success[state_index - 1]
 
 
-def episode_names(plan: Plan, heldout_cameras) -> list[str]:
-    """The episodes a plan writes: itself, and its held-out-camera copy (test only)."""
-    return [plan.name] + ([f"{plan.name}-heldout"] if plan.split == "test" and heldout_cameras else [])
+def episode_names(plan: Plan, opts: BuildOptions) -> list[str]:
+    """The episodes a plan writes: itself, its held-out-camera copy (test only) and its copies
+    from the extra cameras (train only)."""
+    heldout = [f"{plan.name}-heldout"] if plan.split == "test" and opts.heldout_cameras else []
+    extra = [f"{plan.name}-{c}" for c in opts.extra_cameras] if plan.split == "train" else []
+    return [plan.name] + heldout + extra
 
 
-def check_cameras(camera, heldout_cameras, known, platform: str) -> tuple[tuple, tuple]:
-    """(training cameras, held-out cameras), each known and no camera in both; else SpomError."""
-    cameras = (camera,) if isinstance(camera, str) else tuple(dict.fromkeys(camera))
-    for c in cameras or ("",):
-        if c not in known:
-            raise SpomError(f"unknown {platform} camera {c!r} (known: {', '.join(known)})")
-    heldout = (heldout_cameras,) if isinstance(heldout_cameras, str) else tuple(dict.fromkeys(heldout_cameras))
+def _camera_list(cameras) -> tuple:
+    return (cameras,) if isinstance(cameras, str) else tuple(dict.fromkeys(cameras))
+
+
+def check_cameras(camera, heldout_cameras, known, platform: str, extra_cameras=()) -> tuple[tuple, tuple, tuple]:
+    """(training cameras, held-out cameras, extra cameras), each known and none in two of them;
+    else SpomError."""
+    cameras, heldout, extra = _camera_list(camera), _camera_list(heldout_cameras), _camera_list(extra_cameras)
+    for option, given in (("--camera", cameras or ("",)), ("--heldout-cameras", heldout), ("--extra-cameras", extra)):
+        for c in given:
+            if c not in known:
+                raise SpomError(f"unknown {platform} camera {c!r} in {option} (known: {', '.join(known)})")
     for c in heldout:
-        if c not in known:
-            raise SpomError(f"unknown {platform} camera {c!r} in --heldout-cameras (known: {', '.join(known)})")
+        if c in cameras or c in extra:
+            raise SpomError(f"--heldout-cameras {c}: also a training camera (--camera or --extra-cameras); a "
+                            "held-out camera is one training never sees")
+    for c in extra:
         if c in cameras:
-            raise SpomError(f"--heldout-cameras {c}: also a training camera (--camera); a held-out camera is "
-                            "one training never sees")
-    return cameras, heldout
+            raise SpomError(f"--extra-cameras {c}: already a --camera; an extra camera adds a view the "
+                            "episodes do not have")
+    return cameras, heldout, extra
 
 
 def check_tasks(tasks, default, known, platform: str, option: str = "--tasks", name=lambda t: t) -> tuple:
@@ -232,18 +244,25 @@ class EpisodeMaker:
         episode = {"name": plan.name, "split": plan.split, "instruction": self.sentence(said, words),
                    "label": mode is None, "extra": extra, "before": images[0], "after": images[-1],
                    "frames": images if video else []}
-        names = episode_names(plan, self.opts.heldout_cameras)
-        if len(names) == 1:
-            return [episode]
-        # The same rollout from a camera training never saw (and its own scene draws): a paired
-        # measure of viewpoint shift, before and after only.
-        cams = self.opts.heldout_cameras
-        camera = cams[int(rng(self.opts.seed, 7, plan.key).integers(len(cams)))]
-        other = {**extra, "camera": camera, "of_episode": plan.name}
-        other.pop("success_frame", None)
-        before, after = self.render(env, [run.states[0], run.states[-1]], camera, plan.key, 1, other)
-        return [episode, {**episode, "name": names[1], "split": CAMERA_SPLIT, "extra": other,
-                          "before": before, "after": after, "frames": []}]
+        episodes = [episode]
+
+        def copy(name: str, split: str, camera: str, view: int) -> dict:
+            """The same rollout seen from `camera` under its own scene draws, before and after only."""
+            other = {**extra, "camera": camera, "of_episode": plan.name}
+            other.pop("success_frame", None)
+            before, after = self.render(env, [run.states[0], run.states[-1]], camera, plan.key, view, other)
+            return {**episode, "name": name, "split": split, "extra": other, "before": before, "after": after,
+                    "frames": []}
+
+        if plan.split == "test" and self.opts.heldout_cameras:
+            # from a camera training never saw: a paired measure of viewpoint shift
+            cams = self.opts.heldout_cameras
+            camera = cams[int(rng(self.opts.seed, 7, plan.key).integers(len(cams)))]
+            episodes.append(copy(f"{plan.name}-heldout", CAMERA_SPLIT, camera, 1))
+        if plan.split == "train":  # more viewpoints for training without more simulation
+            episodes += [copy(f"{plan.name}-{c}", "train", c, 2 + i) for i, c in enumerate(self.opts.extra_cameras)]
+        assert [e["name"] for e in episodes] == episode_names(plan, self.opts)
+        return episodes
 
 
 def write_episodes(writer, plans: list[Plan], tasks, maker: type[EpisodeMaker], opts, quiet: Callable[[], None],
@@ -251,7 +270,7 @@ def write_episodes(writer, plans: list[Plan], tasks, maker: type[EpisodeMaker], 
     """Make (with maker(opts)) and write every planned episode `writer` lacks, held-out copies
     included, in `workers` processes; episodes of one task travel together, so each worker
     builds fewer task envs."""
-    todo = [p for p in plans if not all(writer.has(n) for n in episode_names(p, opts.heldout_cameras))]
+    todo = [p for p in plans if not all(writer.has(n) for n in episode_names(p, opts))]
     by_task = [[p for p in todo if p.task == t] for t in tasks]
     units = [ps[i:i + _UNIT] for ps in by_task for i in range(0, len(ps), _UNIT)]
     bar = tqdm(total=len(plans), initial=len(plans) - len(todo), desc=desc, unit="episode",
@@ -259,10 +278,10 @@ def write_episodes(writer, plans: list[Plan], tasks, maker: type[EpisodeMaker], 
 
     def save(results):
         for r in results:
-            if not writer.has(r["name"]):  # a kill may have left an episode without its held-out copy
+            if not writer.has(r["name"]):  # a kill may have left an episode without its copies
                 writer.write(r["name"], r["split"], r["instruction"], r["before"], r["after"],
                              r["label"], r["extra"], r["frames"])
-            if r["split"] != CAMERA_SPLIT:
+            if "of_episode" not in r["extra"]:  # a planned episode, not a copy
                 bar.update()
 
     with bar:

@@ -91,7 +91,8 @@ def _strip_v3(task: str) -> str:
 
 def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str] = "corner",
                     size: int = 224, seed: int = 0, workers: int = 2, frames: int = 16,
-                    progress: bool = True, randomize: str = "none", heldout_cameras=(), heldout_tasks=()) -> Path:
+                    progress: bool = True, randomize: str = "none", heldout_cameras=(), heldout_tasks=(),
+                    extra_cameras=()) -> Path:
     """Build SP-MW at `out` (SP-RT-1 layout + card.json) and return `out`.
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
@@ -104,8 +105,10 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     only, to the split `test-camera` (name `<episode>-heldout`, field `of_episode`).
     heldout_tasks: tasks training never sees; the build adds episodes of them (3 per 20 build
     episodes, the same mix) to the split `test-task` (names `task-episode<N>`).
+    extra_cameras: every training episode is also written seen from each of these cameras (under
+    its own scene draws), as one more training episode each (name `<episode>-<camera>`).
     """
-    cameras, heldout = check_cameras(camera, heldout_cameras, CAMERAS, "Meta-World")
+    cameras, heldout, extra = check_cameras(camera, heldout_cameras, CAMERAS, "Meta-World", extra_cameras)
     unseen = check_tasks(heldout_tasks, (), INSTRUCTIONS, "Meta-World", "--heldout-tasks", _strip_v3)
     if randomize not in LEVELS:
         raise SpomError(f"--randomize must be one of {', '.join(LEVELS)} (got {randomize!r})")
@@ -113,7 +116,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     opts = _Options(seed=check_int("seed", seed, 0), tasks=tasks, cameras=cameras,
                     size=check_int("size", size, 16, 4096),
                     frames=check_int("frames", frames, 2, 1000), randomize=randomize, heldout_cameras=heldout,
-                    heldout_tasks=unseen)
+                    heldout_tasks=unseen, extra_cameras=extra)
     for t in set(opts.tasks) & set(unseen):
         raise SpomError(f"--heldout-tasks {t}: also a training task (--tasks); a held-out task is one training "
                         "never sees")
@@ -134,13 +137,14 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
 
     def options(build: dict | None) -> dict:
         """What must match to continue a build: a larger `episodes` extends it, and held-out
-        cameras or tasks may be added to one made without them (a demo folder from before they
-        existed)."""
-        keys = [k for k in build_options if k not in ("heldout_cameras", "heldout_tasks") or previous.get(k)]
+        cameras or tasks and extra cameras may be added to one made without them (a demo folder
+        from before they existed)."""
+        addable = ("heldout_cameras", "heldout_tasks", "extra_cameras")
+        keys = [k for k in {**build_options, **previous} if k != "episodes" and (k not in addable or previous.get(k))]
         return {k: (build or {}).get(k) for k in keys}
 
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
-                         "frames, randomize, held-out cameras or tasks); use another --out folder or the original options",
+                         "frames, randomize, held-out cameras or tasks, extra cameras); use another --out folder or the original options",
                          key=options) as writer:
         write_episodes(writer, _plan(opts, episodes), opts.tasks + opts.heldout_tasks, _EpisodeMaker, opts,
                        quiet_simulator, workers, progress, "SP-MW", "Meta-World")

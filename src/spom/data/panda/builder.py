@@ -76,7 +76,7 @@ class _EpisodeMaker(EpisodeMaker):
 
 def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = DEFAULT_CAMERA,
                 size: int = 224, seed: int = 0, workers: int = 2, frames: int = 16,
-                progress: bool = True, heldout_cameras=()) -> Path:
+                progress: bool = True, heldout_cameras=(), extra_cameras=()) -> Path:
     """Build SP-Panda at `out` (SP-RT-1 layout + card.json) and return `out`.
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
@@ -85,12 +85,13 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
     Several cameras: each episode (before and after alike) is seen from one of them.
     heldout_cameras: every test episode is also written, from one of these cameras (never a
     training one), before and after only, to the split `test-camera` (name `<episode>-heldout`,
-    field `of_episode`).
+    field `of_episode`). extra_cameras: every training episode is also written seen from each of
+    these cameras, as one more training episode each (name `<episode>-<camera>`).
     """
-    cameras, heldout = check_cameras(camera, heldout_cameras, CAMERAS, "SP-Panda")
+    cameras, heldout, extra = check_cameras(camera, heldout_cameras, CAMERAS, "SP-Panda", extra_cameras)
     opts = BuildOptions(seed=check_int("seed", seed, 0), tasks=check_tasks(tasks, DEFAULT_TASKS, TASKS, "panda-gym"), cameras=cameras,
                     size=check_int("size", size, 16, 4096), frames=check_int("frames", frames, 2, 1000),
-                    heldout_cameras=heldout)
+                    heldout_cameras=heldout, extra_cameras=extra)
     check_int("episodes", episodes, 0, MAX_EPISODES)
     check_int("workers", workers, 1)
     require_simulator()  # before the output folder is made or any worker started
@@ -105,7 +106,7 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
         return {k: (build or {}).get(k) for k in build_options}
 
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
-                         "frames or held-out cameras); use another --out folder or the original options",
+                         "frames, held-out or extra cameras); use another --out folder or the original options",
                          key=options) as writer:
         write_episodes(writer, _plan(opts, episodes), opts.tasks, _EpisodeMaker, opts, quiet_simulator, workers,
                        progress, "SP-Panda", "panda-gym")
