@@ -275,7 +275,8 @@ def test_a_randomised_build_is_deterministic_and_resumes(randomised, tmp_path):
                                          ({"extra_cameras": ["corner"]}, "--extra-cameras corner: already a --camera"),
                                          ({"extra_cameras": ["corner4"], "heldout_cameras": ["corner4"]},
                                           "--heldout-cameras corner4: also a training camera"),
-                                         ({"extra_cameras": ["cornr4"]}, "cornr4.*--extra-cameras")])
+                                         ({"extra_cameras": ["cornr4"]}, "cornr4.*--extra-cameras"),
+                                         ({"orbit_views": -1}, "--orbit-views")])
 def test_bad_scene_options_are_named(tmp_path, kwargs, bad):
     with pytest.raises(SpomError, match=bad):
         build_metaworld(tmp_path / "x", episodes=2, progress=False, **kwargs)
@@ -327,3 +328,47 @@ def test_extra_cameras_add_training_views_of_the_same_rollouts(built, tmp_path):
     for other in ([], ["corner4"]):  # once there, neither dropped nor changed by a rerun
         with pytest.raises(SpomError, match="another build"):
             build_metaworld(out, workers=1, **{**ARGS, "extra_cameras": other})
+
+
+def test_orbit_cameras_look_at_the_table_away_from_the_held_out_directions():
+    from spom.data.build import rng
+    from spom.data.metaworld.scene import AZIMUTH_GAP, ORBIT, draw_orbit
+
+    avoid = [-33.0, 178.0]  # one near the wrap-around
+    for i in range(300):
+        orbit = draw_orbit(rng(i), avoid)
+        assert all(abs((orbit.azimuth_deg - a + 180) % 360 - 180) >= AZIMUTH_GAP for a in avoid)
+        assert ORBIT["elevation_deg"][0] <= orbit.elevation_deg <= ORBIT["elevation_deg"][1]
+        pos, quat = orbit.pose()
+        w, x, y, z = quat
+        # the camera's -z axis (its view) points at the target, its y axis (image up) upwards
+        view = -np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
+        to_target = np.asarray(orbit.target) - pos
+        assert np.allclose(view, to_target / np.linalg.norm(to_target), atol=1e-6)
+        assert 2 * (y * z + w * x) > 0
+        assert np.isclose(np.linalg.norm(to_target), orbit.distance_m)
+
+
+def test_orbit_views_add_training_views_from_unseen_directions(built, tmp_path):
+    from spom.data.metaworld.scene import AZIMUTH_GAP, azimuth_of
+
+    grown = build_metaworld(tmp_path / "orbit", workers=1, **{**ARGS, "orbit_views": 2,
+                                                               "heldout_cameras": ["corner2", "corner3"]})
+    ds, plain = read_dataset(grown, strict=True), read_dataset(built)
+    views = {e.id: e for e in ds.split("train")}
+    assert len(views) == 3 * len(plain.split("train"))
+    heldout = [azimuth_of(p) for p in ((1.3, -0.2), (0.9, 0.0))]  # corner2, corner3 (Meta-World's XML)
+    drawn = []
+    for e in plain.split("train"):
+        for i in range(2):
+            v = views[f"{e.id}-orbit{i}"]
+            assert (v.label, v.instruction, v.extra["camera"], v.extra["of_episode"]) == (e.label, e.instruction, "orbit", e.id)
+            az = v.extra["orbit"]["azimuth_deg"]
+            assert all(abs((az - a + 180) % 360 - 180) >= AZIMUTH_GAP for a in heldout)
+            drawn.append(az)
+            with Image.open(v.before) as a, Image.open(e.before) as b:
+                assert np.asarray(a).std() > 10 and np.abs(np.asarray(a, float) - np.asarray(b, float)).mean() > 10
+    assert len(set(drawn)) == len(drawn)  # a camera of its own per view
+    assert {k: v for k, v in files(grown).items() if k.startswith(("valid/", "test/"))} == \
+        {k: v for k, v in files(built).items() if k.startswith(("valid/", "test/"))}
+    assert json.loads((grown / "card.json").read_text())["build"]["orbit_views"] == 2

@@ -26,6 +26,9 @@ def register(sub) -> None:
     mw.add_argument("--extra-cameras", nargs="*", default=[], metavar="CAMERA",
                     help="also write every training episode seen from each of these cameras, as more training "
                          "episodes: more viewpoints from the same rollouts, e.g. corner4 topview (default: none)")
+    mw.add_argument("--orbit-views", type=int, default=0, metavar="K",
+                    help="also write every training episode seen from K cameras drawn around the table (away "
+                         "from the held-out cameras' directions), as more training episodes (default: 0)")
     mw.add_argument("--heldout-tasks", nargs="*", default=[], metavar="TASK",
                     help="tasks training never sees: the build adds episodes of them (3 per 20) to the split "
                          "test-task, e.g. plate-slide-side plate-slide-back-side button-press sweep pick-out-of-hole "
@@ -135,7 +138,7 @@ def metaworld(a) -> None:
     _wrote(build_metaworld(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size,
                            seed=a.seed, workers=a.workers, frames=a.frames, randomize=a.randomize,
                            heldout_cameras=a.heldout_cameras, heldout_tasks=a.heldout_tasks,
-                           extra_cameras=a.extra_cameras))
+                           extra_cameras=a.extra_cameras, orbit_views=a.orbit_views))
 
 
 def panda(a) -> None:

@@ -18,6 +18,7 @@ from spom.data.workers import make_episodes
 from spom.errors import SpomError
 
 CAMERA_SPLIT = "test-camera"
+ORBIT = "orbit"  # the camera of an orbit view: the platform's render hook draws its pose
 SETTLE_STEPS = 10  # steps run after the first reported success before the label is read
 SUCCESS_TRIES = 10  # seeds the expert gets to succeed
 TRIES_PER_MODE = 4  # seeds a policy failure mode gets before the next mode is tried
@@ -65,6 +66,7 @@ class BuildOptions:
     frames: int
     heldout_cameras: tuple = ()  # each test episode also seen from one of them: split test-camera
     extra_cameras: tuple = ()  # each training episode also seen from each of them, as more training episodes
+    orbit_views: int = 0  # and from this many cameras drawn around the table (camera ORBIT; SP-MW only)
 
     def record(self, recipe: int) -> dict:
         """The options every simulator build records in card.json (a platform adds its own)."""
@@ -72,7 +74,8 @@ class BuildOptions:
                 "camera": self.cameras[0] if len(self.cameras) == 1 else list(self.cameras),
                 "size": self.size, "seed": self.seed, "frames": self.frames,
                 # recorded where given, so builds made before the option still extend
-                **({"extra_cameras": list(self.extra_cameras)} if self.extra_cameras else {})}
+                **({"extra_cameras": list(self.extra_cameras)} if self.extra_cameras else {}),
+                **({"orbit_views": self.orbit_views} if self.orbit_views else {})}
 
 
 @dataclass
@@ -99,10 +102,10 @@ class Rollout:
 
 def episode_names(plan: Plan, opts: BuildOptions) -> list[str]:
     """The episodes a plan writes: itself, its held-out-camera copy (test only) and its copies
-    from the extra cameras (train only)."""
+    from the extra cameras and orbit views (train only)."""
     heldout = [f"{plan.name}-heldout"] if plan.split == "test" and opts.heldout_cameras else []
-    extra = [f"{plan.name}-{c}" for c in opts.extra_cameras] if plan.split == "train" else []
-    return [plan.name] + heldout + extra
+    extra = [f"{plan.name}-{c}" for c in opts.extra_cameras] + [f"{plan.name}-{ORBIT}{i}" for i in range(opts.orbit_views)]
+    return [plan.name] + heldout + (extra if plan.split == "train" else [])
 
 
 def _camera_list(cameras) -> tuple:
@@ -181,8 +184,9 @@ class EpisodeMaker:
         raise NotImplementedError
 
     def render(self, env, states: list, camera: str, key: int, view: int, extra: dict) -> list:
-        """The states seen from `camera` (view 0: the episode's own, 1: its held-out copy);
-        may record what it drew in `extra`."""
+        """The states seen from `camera` (view 0: the episode's own, 1: its held-out copy, 2 on:
+        extra cameras, 100 on: orbit views, whose camera is ORBIT); may record what it drew in
+        `extra`."""
         raise NotImplementedError
 
     # -- shared
@@ -261,6 +265,8 @@ class EpisodeMaker:
             episodes.append(copy(f"{plan.name}-heldout", CAMERA_SPLIT, camera, 1))
         if plan.split == "train":  # more viewpoints for training without more simulation
             episodes += [copy(f"{plan.name}-{c}", "train", c, 2 + i) for i, c in enumerate(self.opts.extra_cameras)]
+            # views 100 on: adding extra cameras to a build leaves its orbit views as they were
+            episodes += [copy(f"{plan.name}-{ORBIT}{i}", "train", ORBIT, 100 + i) for i in range(self.opts.orbit_views)]
         assert [e["name"] for e in episodes] == episode_names(plan, self.opts)
         return episodes
 

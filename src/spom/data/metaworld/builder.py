@@ -14,9 +14,9 @@ from spom.data.build import (MAX_EPISODES, Plan, check_int, heldout_task_episode
                              resumable_build, rng)
 from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
-from spom.data.metaworld.scene import LEVELS, camera_effects, draw_scene
+from spom.data.metaworld.scene import LEVELS, camera_effects, draw_orbit, draw_scene
 from spom.data.metaworld.sim import CAMERAS, TaskEnv, quiet_simulator, require_simulator
-from spom.data.simulated import BuildOptions, EpisodeMaker, check_cameras, check_tasks, write_episodes
+from spom.data.simulated import ORBIT, BuildOptions, EpisodeMaker, check_cameras, check_tasks, write_episodes
 from spom.errors import SpomError
 
 # Experts that succeed reliably (≥ 18/20 seeds, success flag stable once reached; checked with
@@ -76,13 +76,18 @@ class _EpisodeMaker(EpisodeMaker):
         return paraphrase(task, words)
 
     def render(self, env: TaskEnv, states: list, camera: str, key: int, view: int, extra: dict) -> list:
-        """Under the episode's scene draws, recorded in extra["scene"] when randomised."""
+        """Under the episode's scene draws, recorded in extra["scene"] when randomised; an orbit
+        view's camera drawn away from the held-out cameras, recorded in extra["orbit"]."""
         level = self.opts.randomize
         scene = draw_scene(level, rng(self.opts.seed, 5, key, view))
         noise = rng(self.opts.seed, 6, key, view)
         if level != "none":
             extra["scene"] = scene.to_dict()
-        return [camera_effects(env.render(s, camera, scene), scene, noise) for s in states]
+        orbit = None
+        if camera == ORBIT:
+            orbit = draw_orbit(rng(self.opts.seed, 8, key, view), [env.azimuth(c) for c in self.opts.heldout_cameras])
+            extra["orbit"] = orbit.to_dict()
+        return [camera_effects(env.render(s, camera, scene, orbit), scene, noise) for s in states]
 
 
 def _strip_v3(task: str) -> str:
@@ -92,7 +97,7 @@ def _strip_v3(task: str) -> str:
 def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str] = "corner",
                     size: int = 224, seed: int = 0, workers: int = 2, frames: int = 16,
                     progress: bool = True, randomize: str = "none", heldout_cameras=(), heldout_tasks=(),
-                    extra_cameras=()) -> Path:
+                    extra_cameras=(), orbit_views: int = 0) -> Path:
     """Build SP-MW at `out` (SP-RT-1 layout + card.json) and return `out`.
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
@@ -107,6 +112,10 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     episodes, the same mix) to the split `test-task` (names `task-episode<N>`).
     extra_cameras: every training episode is also written seen from each of these cameras (under
     its own scene draws), as one more training episode each (name `<episode>-<camera>`).
+    orbit_views: and from this many cameras drawn around the table's middle (azimuth, elevation,
+    distance, field of view, look-at point; scene.py), each at least scene.AZIMUTH_GAP degrees in
+    azimuth from every held-out camera (names `<episode>-orbit<i>`, camera `orbit`, the draw in
+    `orbit`).
     """
     cameras, heldout, extra = check_cameras(camera, heldout_cameras, CAMERAS, "Meta-World", extra_cameras)
     unseen = check_tasks(heldout_tasks, (), INSTRUCTIONS, "Meta-World", "--heldout-tasks", _strip_v3)
@@ -116,7 +125,8 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     opts = _Options(seed=check_int("seed", seed, 0), tasks=tasks, cameras=cameras,
                     size=check_int("size", size, 16, 4096),
                     frames=check_int("frames", frames, 2, 1000), randomize=randomize, heldout_cameras=heldout,
-                    heldout_tasks=unseen, extra_cameras=extra)
+                    heldout_tasks=unseen, extra_cameras=extra,
+                    orbit_views=check_int("orbit-views", orbit_views, 0, 100))
     for t in set(opts.tasks) & set(unseen):
         raise SpomError(f"--heldout-tasks {t}: also a training task (--tasks); a held-out task is one training "
                         "never sees")
@@ -139,12 +149,12 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
         """What must match to continue a build: a larger `episodes` extends it, and held-out
         cameras or tasks and extra cameras may be added to one made without them (a demo folder
         from before they existed)."""
-        addable = ("heldout_cameras", "heldout_tasks", "extra_cameras")
+        addable = ("heldout_cameras", "heldout_tasks", "extra_cameras", "orbit_views")
         keys = [k for k in {**build_options, **previous} if k != "episodes" and (k not in addable or previous.get(k))]
         return {k: (build or {}).get(k) for k in keys}
 
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
-                         "frames, randomize, held-out cameras or tasks, extra cameras); use another --out folder or the original options",
+                         "frames, randomize, held-out cameras or tasks, extra cameras or orbit views); use another --out folder or the original options",
                          key=options) as writer:
         write_episodes(writer, _plan(opts, episodes), opts.tasks + opts.heldout_tasks, _EpisodeMaker, opts,
                        quiet_simulator, workers, progress, "SP-MW", "Meta-World")

@@ -8,7 +8,8 @@ Camera: a position offset, a small rotation about a random axis through the came
 field-of-view factor, around the episode's named camera. Light: each light's diffuse and
 ambient intensity scaled, its direction tilted. Image: rendered, then shrunk by a factor and
 scaled back (a lower-resolution sensor), Gaussian blur, sensor noise, and JPEG compression at
-a drawn quality. What the renderer fixes when its GL context is made (shadow-map size,
+a drawn quality. Orbit views (`--orbit-views K`): a camera placed anywhere around the table,
+looking at its middle, away from the held-out cameras' directions. What the renderer fixes when its GL context is made (shadow-map size,
 multisampling) cannot change per episode: every build renders with sim.py's fast setting.
 """
 
@@ -65,11 +66,63 @@ def draw_scene(level: str, g: np.random.Generator) -> Scene:
                  round(float(g.uniform(*r["noise"])), 4), int(g.integers(r["jpeg"][0], r["jpeg"][1] + 1)))
 
 
-class Staged:
-    """The scene's camera and lights set on a MuJoCo model for one render, put back after."""
+# Where an orbit camera may be: around the middle of the table (where every task happens), at
+# any azimuth at least AZIMUTH_GAP from a held-out camera's, so test-camera stays unseen.
+ORBIT_TARGET = (0.0, 0.65, 0.05)
+ORBIT = {"elevation_deg": (15.0, 65.0), "distance_m": (1.0, 2.0), "fovy_deg": (40.0, 60.0), "target_jitter_m": 0.1}
+AZIMUTH_GAP = 25.0
 
-    def __init__(self, model, camera_id: int, scene: Scene):
-        self.model, self.cam, self.scene = model, camera_id, scene
+
+@dataclass(frozen=True)
+class Orbit:
+    """One orbit camera (recorded in its episode's info.json as `orbit`)."""
+    azimuth_deg: float
+    elevation_deg: float
+    distance_m: float
+    fovy_deg: float
+    target: tuple
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(position, MuJoCo quaternion) of a camera looking at the target, the world's z up."""
+        import mujoco
+
+        az, el = np.deg2rad(self.azimuth_deg), np.deg2rad(self.elevation_deg)
+        back = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])  # camera z: away from the view
+        right = np.cross([0.0, 0.0, 1.0], back)
+        right /= np.linalg.norm(right)
+        up = np.cross(back, right)
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.column_stack([right, up, back]).flatten())
+        return np.asarray(self.target) + self.distance_m * back, quat
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+def azimuth_of(position) -> float:
+    """A camera position's azimuth around ORBIT_TARGET, degrees."""
+    x, y = np.asarray(position)[:2] - np.asarray(ORBIT_TARGET)[:2]
+    return float(np.degrees(np.arctan2(y, x)))
+
+
+def draw_orbit(g: np.random.Generator, avoid_azimuths=()) -> Orbit:
+    """An orbit camera at least AZIMUTH_GAP degrees in azimuth from each of `avoid_azimuths`."""
+    while True:
+        az = float(g.uniform(-180.0, 180.0))
+        if all(abs((az - a + 180.0) % 360.0 - 180.0) >= AZIMUTH_GAP for a in avoid_azimuths):
+            break
+    jitter = g.uniform(-1, 1, 3) * ORBIT["target_jitter_m"]
+    return Orbit(round(az, 3), round(float(g.uniform(*ORBIT["elevation_deg"])), 3),
+                 round(float(g.uniform(*ORBIT["distance_m"])), 4), round(float(g.uniform(*ORBIT["fovy_deg"])), 3),
+                 tuple(round(float(t + j), 4) for t, j in zip(ORBIT_TARGET, jitter)))
+
+
+class Staged:
+    """The scene's camera and lights set on a MuJoCo model for one render, put back after; an
+    orbit puts the camera at its pose first."""
+
+    def __init__(self, model, camera_id: int, scene: Scene, orbit: Orbit | None = None):
+        self.model, self.cam, self.scene, self.orbit = model, camera_id, scene, orbit
 
     def __enter__(self):
         import mujoco
@@ -77,6 +130,9 @@ class Staged:
         m, s, c = self.model, self.scene, self.cam
         self.saved = (m.cam_pos[c].copy(), m.cam_quat[c].copy(), float(m.cam_fovy[c]), m.light_diffuse.copy(),
                       m.light_ambient.copy(), m.light_dir.copy())
+        if self.orbit is not None:
+            m.cam_pos[c], m.cam_quat[c] = self.orbit.pose()
+            m.cam_fovy[c] = self.orbit.fovy_deg
         if s.level == "none":
             return self
         m.cam_pos[c] += np.asarray(s.shift_m)

@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from spom.data.metaworld.scene import Scene, Staged
+from spom.data.metaworld.scene import Orbit, Scene, Staged, azimuth_of
 from spom.data.simulated import SETTLE_STEPS, Rollout
 from spom.errors import SpomError
 
@@ -104,14 +104,20 @@ class TaskEnv:
                 break
         return out
 
-    def render(self, state: np.ndarray, camera: str = "corner", scene: Scene | None = None) -> np.ndarray:
-        """The frame of `state` from `camera`, moved and lit as `scene` says (scene.py)."""
+    def azimuth(self, camera: str) -> float:
+        """A fixed camera's azimuth around the table's middle (scene.azimuth_of)."""
+        return azimuth_of(self.raw.model.cam_pos[self.raw.model.camera(camera).id])
+
+    def render(self, state: np.ndarray, camera: str = "corner", scene: Scene | None = None,
+               orbit: Orbit | None = None) -> np.ndarray:
+        """The frame of `state` from `camera` (or, given an orbit, from there), moved and lit
+        as `scene` says (scene.py)."""
         import mujoco
 
         raw = self.raw
-        cam = raw.model.camera(camera).id
+        cam = raw.model.camera("corner" if orbit else camera).id
         raw.mujoco_renderer.camera_id = cam
-        with Staged(raw.model, cam, scene or Scene("none")):
+        with Staged(raw.model, cam, scene or Scene("none"), orbit):
             mujoco.mj_setState(raw.model, raw.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
             mujoco.mj_forward(raw.model, raw.data)
             for site in raw._target_site_config:  # as step() does: goal markers sit at the targets
