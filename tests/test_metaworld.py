@@ -332,13 +332,13 @@ def test_extra_cameras_add_training_views_of_the_same_rollouts(built, tmp_path):
 
 def test_orbit_cameras_look_at_the_table_away_from_the_held_out_directions():
     from spom.data.build import rng
-    from spom.data.metaworld.scene import AZIMUTH_GAP, ORBIT, draw_orbit
+    from spom.data.metaworld.scene import AZIMUTH_GAP, ORBIT_RANGES, draw_orbit
 
     avoid = [-33.0, 178.0]  # one near the wrap-around
     for i in range(300):
         orbit = draw_orbit(rng(i), avoid)
         assert all(abs((orbit.azimuth_deg - a + 180) % 360 - 180) >= AZIMUTH_GAP for a in avoid)
-        assert ORBIT["elevation_deg"][0] <= orbit.elevation_deg <= ORBIT["elevation_deg"][1]
+        assert ORBIT_RANGES["elevation_deg"][0] <= orbit.elevation_deg <= ORBIT_RANGES["elevation_deg"][1]
         pos, quat = orbit.pose()
         w, x, y, z = quat
         # the camera's -z axis (its view) points at the target, its y axis (image up) upwards

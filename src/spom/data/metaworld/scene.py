@@ -9,8 +9,9 @@ field-of-view factor, around the episode's named camera. Light: each light's dif
 ambient intensity scaled, its direction tilted. Image: rendered, then shrunk by a factor and
 scaled back (a lower-resolution sensor), Gaussian blur, sensor noise, and JPEG compression at
 a drawn quality. Orbit views (`--orbit-views K`): a camera placed anywhere around the table,
-looking at its middle, away from the held-out cameras' directions. What the renderer fixes when its GL context is made (shadow-map size,
-multisampling) cannot change per episode: every build renders with sim.py's fast setting.
+looking at its middle, away from the held-out cameras' directions. What the renderer fixes
+when its GL context is made (shadow-map size, multisampling) cannot change per episode: every
+build renders with sim.py's fast setting.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def draw_scene(level: str, g: np.random.Generator) -> Scene:
 # Where an orbit camera may be: around the middle of the table (where every task happens), at
 # any azimuth at least AZIMUTH_GAP from a held-out camera's, so test-camera stays unseen.
 ORBIT_TARGET = (0.0, 0.65, 0.05)
-ORBIT = {"elevation_deg": (15.0, 65.0), "distance_m": (1.0, 2.0), "fovy_deg": (40.0, 60.0), "target_jitter_m": 0.1}
+ORBIT_RANGES = {"elevation_deg": (15.0, 65.0), "distance_m": (1.0, 2.0), "fovy_deg": (40.0, 60.0), "target_jitter_m": 0.1}
 AZIMUTH_GAP = 25.0
 
 
@@ -111,9 +112,9 @@ def draw_orbit(g: np.random.Generator, avoid_azimuths=()) -> Orbit:
         az = float(g.uniform(-180.0, 180.0))
         if all(abs((az - a + 180.0) % 360.0 - 180.0) >= AZIMUTH_GAP for a in avoid_azimuths):
             break
-    jitter = g.uniform(-1, 1, 3) * ORBIT["target_jitter_m"]
-    return Orbit(round(az, 3), round(float(g.uniform(*ORBIT["elevation_deg"])), 3),
-                 round(float(g.uniform(*ORBIT["distance_m"])), 4), round(float(g.uniform(*ORBIT["fovy_deg"])), 3),
+    jitter = g.uniform(-1, 1, 3) * ORBIT_RANGES["target_jitter_m"]
+    return Orbit(round(az, 3), round(float(g.uniform(*ORBIT_RANGES["elevation_deg"])), 3),
+                 round(float(g.uniform(*ORBIT_RANGES["distance_m"])), 4), round(float(g.uniform(*ORBIT_RANGES["fovy_deg"])), 3),
                  tuple(round(float(t + j), 4) for t, j in zip(ORBIT_TARGET, jitter)))
 
 
