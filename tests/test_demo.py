@@ -32,6 +32,10 @@ def test_demo_end_to_end(tmp_path, capsys):
     unseen = report["seeds"]["contrastive"]["held_out"]["test-task"]
     assert unseen["n"] == 3 and set(unseen["per_task"]) <= set(DEFAULT_HELDOUT_TASKS)
     assert "SP-MW test-task split (held out: tasks " in text
+    # and every rollout of a platform training never saw (SP-Panda: 1 per 8 build episodes, at least 10)
+    other = report["seeds"]["contrastive"]["held_out"]["test-platform"]
+    assert other["n"] == 10 and set(other["per_platform"]) == {"panda-gym"}
+    assert "SP-Panda test-platform split (held out: platforms panda-gym), 10 episodes" in text
     # operating points chosen on validation, realised on test against their targets
     points = report["operating_points"]
     assert set(points) == {"default", "accuracy", "precision:0.95", "recall:0.95", "conformal:0.1"}

@@ -16,10 +16,12 @@ def sources(tmp_path_factory):
     root = tmp_path_factory.mktemp("sources")
     a = write_synthetic(root / "a", counts=(("train", 12), ("valid", 4), ("test", 4)), frames=True, source="sim-a")
     b = write_synthetic(root / "b", counts=(("train", 12), ("valid", 4), ("test", 6)), seed=1, source="sim-b")
-    with DatasetWriter(b) as w:  # a held-out-camera copy, as the builders write them
+    with DatasetWriter(b) as w:  # a held-out-camera copy and an extra-camera one, as the builders write them
         ep = read_dataset(b).split("test")[0]
         w.write(f"{ep.id}-heldout", "test-camera", ep.instruction, ep.before, ep.after, ep.label,
                 {**ep.extra, "of_episode": ep.id})
+        ep = read_dataset(b).split("train")[0]
+        w.write(f"{ep.id}-top", "train", ep.instruction, ep.before, ep.after, ep.label, {**ep.extra, "of_episode": ep.id})
     return a, b
 
 
@@ -41,20 +43,22 @@ def test_a_mix_keeps_every_episode_with_its_platform(sources, tmp_path):
     copy = mixed.split("test-camera")[0]
     assert copy.extra["of_episode"] == copy.id.removesuffix("-heldout")  # renamed with its episode
     card = json.loads((out / "card.json").read_text())
-    assert card["platforms"] == {"sim-a": 20, "sim-b": 23}
+    assert card["platforms"] == {"sim-a": 20, "sim-b": 24}
     assert [s["platform"] for s in card["build"]["sources"]] == ["sim-a", "sim-b"]
     before = files(out)
     assert mix_datasets([a, b], out, progress=False) == out and files(out) == before  # a rerun changes nothing
 
 
-def test_a_held_out_platform_is_only_its_test_episodes(sources, tmp_path):
+def test_a_held_out_platform_is_each_of_its_rollouts_once(sources, tmp_path):
     a, b = sources
     out = mix_datasets([a, b], tmp_path / "mix", test_platform="sim-b", progress=False)
     mixed = read_dataset(out, strict=True)
     held = mixed.split("test-platform")
-    assert sorted(e.extra["mixed_from"] for e in held) == sorted(e.id for e in read_dataset(b).split("test"))
+    src = read_dataset(b)
+    rollouts = [e.id for s in ("train", "valid", "test") for e in src.split(s) if "of_episode" not in e.extra]
+    assert len(rollouts) == 22 and sorted(e.extra["mixed_from"] for e in held) == sorted(rollouts)
     trained_on = {e.extra["platform"] for s in ("train", "valid", "test") for e in mixed.split(s)}
-    assert trained_on == {"sim-a"} and not mixed.splits.get("test-camera")  # its held-out copies left out too
+    assert trained_on == {"sim-a"} and not mixed.splits.get("test-camera")  # its camera copies left out
     assert json.loads((out / "card.json").read_text())["build"]["test_platform"] == "sim-b"
 
 
@@ -66,9 +70,9 @@ def test_training_on_a_mix_reports_the_held_out_platform_per_platform(sources, t
     summary = train_run(read_dataset(out), tmp_path / "run", tiny_preset(epochs=1), cache_dir=tmp_path / "c",
                         progress=False)
     held = summary["models"]["contrastive"]["held_out"]["test-platform"]
-    assert held["n"] == 6 and set(held["per_platform"]) == {"sim-b"}
+    assert held["n"] == 22 and set(held["per_platform"]) == {"sim-b"}
     report = json.loads((tmp_path / "run" / "train_report.json").read_text())
-    assert report["models"]["contrastive"]["held_out"]["test-platform"]["n"] == 6
+    assert report["models"]["contrastive"]["held_out"]["test-platform"]["n"] == 22
 
 
 def test_a_changed_source_or_other_options_are_refused(sources, tmp_path):
@@ -103,7 +107,7 @@ def test_cli_mixes_and_names_a_malformed_source(sources, tmp_path, capsys):
     a, b = sources
     code, out, _ = run(capsys, "data", "mix", a, b, "--out", tmp_path / "mix", "--test-platform", "sim-a")
     assert code == 0 and "card.json" in out
-    assert len(read_dataset(tmp_path / "mix").split("test-platform")) == 4
+    assert len(read_dataset(tmp_path / "mix").split("test-platform")) == 20
     broken = write_synthetic(tmp_path / "broken", counts=(("train", 3),), source="sim-c")
     next((broken / "train").iterdir()).joinpath("0.jpg").write_bytes(b"not a jpeg")
     code, _, err = run(capsys, "data", "mix", a, broken, "--out", tmp_path / "mix2")

@@ -1,8 +1,10 @@
 """`spom demo`: the whole method on the embedded default, offline, in minutes on a CPU.
 
-Builds a small SP-MW dataset from Meta-World rollouts, extracts frozen features once, trains the
-offline λ-Repformer and two sanity models on the same features (instruction + after image;
-instruction only), evaluates all on test, and leaves DIR/checkpoint and DIR/report.json.
+Builds a small SP-MW dataset from Meta-World rollouts and a smaller SP-Panda one (another robot
+and simulator), mixes them with SP-Panda held out whole, extracts frozen features once, trains
+the offline λ-Repformer and two sanity models on the same features (instruction + after image;
+instruction only), evaluates all on test and on every held-out split (unseen cameras, unseen
+tasks, the unseen platform), and leaves DIR/checkpoint and DIR/report.json.
 """
 
 from __future__ import annotations
@@ -21,20 +23,26 @@ from spom.presets import get_preset
 DEMO_EPISODES = 1200
 DEMO_SEEDS = (0, 1, 2)
 DEMO_HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes from cameras training never sees
+PANDA_SHARE = 8  # test-platform: one SP-Panda rollout per 8 SP-MW episodes (150 for the demo's 1,200)
 
 
 def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = None, device="auto",
              precision: str = "fp32") -> dict:
     from spom.data.metaworld import DEFAULT_HELDOUT_TASKS, build_metaworld
+    from spom.data.mix import PLATFORM_SPLIT, mix_datasets
+    from spom.data.panda import build_panda
     from spom.experiment import train_run
     from spom.predict import Predictor
 
     out = Path(out)
     seeds = tuple(seeds or DEMO_SEEDS)
     t0 = time.time()
-    data = build_metaworld(out / "data", episodes=episodes or DEMO_EPISODES, seed=0,
-                           heldout_cameras=DEMO_HELDOUT_CAMERAS, heldout_tasks=DEFAULT_HELDOUT_TASKS)
-    ds = read_dataset(data, strict=True)
+    episodes = episodes or DEMO_EPISODES
+    mw = build_metaworld(out / "sp-mw", episodes=episodes, seed=0,
+                         heldout_cameras=DEMO_HELDOUT_CAMERAS, heldout_tasks=DEFAULT_HELDOUT_TASKS)
+    panda = build_panda(out / "sp-panda", episodes=max(10, episodes // PANDA_SHARE), seed=0)
+    # trained on SP-MW alone: every SP-Panda rollout is a zero-shot test (split test-platform)
+    ds = read_dataset(mix_datasets([mw, panda], out / "data", test_platform="panda-gym", link=True), strict=True)
     t_data = time.time() - t0
     preset = get_preset("offline")
     if epochs:
@@ -47,7 +55,8 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
         print(f"  {entry['name']:<18} accuracy {format_mean_std(entry['test_accuracy'])}   "
               f"swap accuracy {_fmt(entry.get('test_swap_accuracy'))}")
     for split, held in summary["models"]["contrastive"].get("held_out", {}).items():
-        print(f"SP-MW {split} split (held out: {describe_held_out(ds, split)}), {held['n']} episodes:")
+        name = "SP-Panda" if split == PLATFORM_SPLIT else "SP-MW"
+        print(f"{name} {split} split (held out: {describe_held_out(ds, split)}), {held['n']} episodes:")
         for entry in summary["models"].values():
             h = entry["held_out"][split]
             print(f"  {entry['name']:<18} accuracy {format_mean_std(h['accuracy'])}"

@@ -82,8 +82,8 @@ def register(sub) -> None:
     mx.add_argument("sources", nargs="+", metavar="DATASET", help="dataset folders (at least two)")
     mx.add_argument("--out", required=True, help=OUT_HELP)
     mx.add_argument("--test-platform", default=None, metavar="PLATFORM",
-                    help="hold this platform out whole (e.g. panda-gym): its test episodes become the split "
-                         "test-platform, the rest of it is left out (default: none)")
+                    help="hold this platform out whole (e.g. panda-gym): each of its rollouts (train, valid and "
+                         "test, once each) goes to the split test-platform, none to training (default: none)")
     mx.add_argument("--link", action="store_true", help="symlink images instead of copying")
     mx.set_defaults(func=mix)
 

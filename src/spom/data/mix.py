@@ -4,9 +4,10 @@ keeping its task and recording its platform.
 Episodes are renamed `<platform>-<episode>` (a second source of one platform: `<platform>2-...`),
 and get `platform` (the simulator or source they come from) and `mixed_from` (their name in
 the source). Splits are kept, held-out ones included. With `test_platform`, that platform is
-held out whole: its test episodes become the split `test-platform` and nothing else of it is
-kept, so a model trained on the mix has never seen the platform (a zero-shot measure); its
-in-distribution test figure, trained on it, is the paired reference.
+held out whole: a model trained on the mix never sees it, so each of its rollouts is a zero-shot
+test. Its train, valid and test episodes become the split `test-platform`, once each as its own
+camera saw them (its held-out and extra-camera copies are left out); a model trained on the
+platform itself is compared on the test episodes among them (`mixed_from`).
 """
 
 from __future__ import annotations
@@ -81,8 +82,8 @@ def mix_datasets(sources, out, test_platform: str | None = None, link: bool = Fa
         for ep in ds.all_episodes():
             split = ep.split
             if platform == test_platform:
-                if split != "test":
-                    continue
+                if split not in ("train", "valid", "test") or "of_episode" in ep.extra:
+                    continue  # a copy of a rollout (another camera) or a held-out task
                 split = PLATFORM_SPLIT
             plan.append((ep, split, f"{tag}-{ep.id}", platform, tag))
     with resumable_build(out, card, "holds a mix of other datasets (or of their earlier contents); use another "
