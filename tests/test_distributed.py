@@ -76,3 +76,32 @@ def test_parallel_seeds_train_the_models_sequential_training_does(synthetic_data
     assert strip[0] == strip[1] and len(strip[0]) == 6
     code, _, err = run(capsys, *common, "--out", tmp_path / "x", "--parallel-seeds", "--unfreeze")
     assert code == 2 and "--parallel-seeds: not with --unfreeze" in err
+
+
+def test_parallel_training_queues_every_variants_seeds_and_keeps_their_order(synthetic_dataset, tmp_path):
+    """The demo's path: several variants' seeds in one pool of workers (a worker done with one
+    variant starts the next), each model as sequential training gives it on one thread."""
+    import torch
+
+    from spom.data import read_dataset
+    from spom.experiment import train_run
+
+    ds, variants = read_dataset(synthetic_dataset), ("contrastive", "after_only")
+    one = train_run(ds, tmp_path / "one", tiny_preset(2), seeds=(0, 1), variants=variants,
+                    cache_dir=tmp_path / "cache", progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # two workers of one thread each
+    try:
+        side = train_run(ds, tmp_path / "side", tiny_preset(2), seeds=(0, 1), variants=variants,
+                         cache_dir=tmp_path / "cache", progress=False, parallel_seeds=True)
+    finally:
+        torch.set_num_threads(threads)
+    for variant, folder in (("contrastive", ""), ("after_only", "after_only")):
+        assert one["models"][variant]["runs"][1]["valid_accuracy"] == side["models"][variant]["runs"][1]["valid_accuracy"]
+        for seed in (0, 1):
+            a, b = (tmp_path / d / folder / f"seed{seed}/checkpoint/model.safetensors" for d in ("one", "side"))
+            assert a.read_bytes() == b.read_bytes()
+    logs = [[json.loads(line) for line in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
+            for d in ("one", "side")]
+    assert [(r["model"], r["seed"], r["epoch"]) for r in logs[1]] == [(r["model"], r["seed"], r["epoch"]) for r in logs[0]]
+    assert [r["model"] for r in logs[1]][::2] == ["contrastive"] * 2 + ["after_only"] * 2

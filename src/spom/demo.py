@@ -13,6 +13,8 @@ import dataclasses
 import time
 from pathlib import Path
 
+import torch
+
 from spom.atomic import atomic_write_json
 from spom.data.layout import read_dataset
 from spom.evaluate import swap_accuracy
@@ -31,6 +33,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     from spom.data.metaworld import DEFAULT_HELDOUT_TASKS, build_metaworld
     from spom.data.mix import PLATFORM_SPLIT, mix_datasets
     from spom.data.panda import build_panda
+    from spom.device import resolve_device
     from spom.experiment import train_run
     from spom.predict import Predictor
 
@@ -47,9 +50,12 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     preset = get_preset("offline")
     if epochs:
         preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs))
+    # On CPUs, the nine models train side by side, one thread each: these small models run no
+    # faster on two threads than on one (benchmarks/bench_training.py), so two cores train two.
+    parallel = resolve_device(device).type == "cpu" and torch.get_num_threads() > 1
     summary = train_run(ds, out, preset, seeds=seeds,
                         variants=("contrastive", "after_only", "instruction_only"), cache_dir=out / "cache",
-                        device=device, precision=precision)
+                        device=device, precision=precision, parallel_seeds=parallel)
     print(f"\nSP-MW test split, {len(ds.split('test'))} episodes, mean ± std over seeds {list(seeds)}:")
     for entry in summary["models"].values():
         print(f"  {entry['name']:<18} accuracy {format_mean_std(entry['test_accuracy'])}   "

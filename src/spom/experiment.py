@@ -66,7 +66,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
     """Train every (variant, seed) on `device` at `precision` (variants: the preset's own by
     default; the first is the run's model, at RUN/checkpoint, the others under RUN/<variant>/); log_to: extra epoch sinks
     ("tensorboard") besides RUN/metrics.jsonl; features_in: where the feature tables live
-    (auto, memory, disk: load_tables); parallel_seeds: the seeds side by side (spom.seeds).
+    (auto, memory, disk: load_tables); parallel_seeds: the models side by side (spom.seeds).
     Under torchrun, each model is trained by all the processes together (spom.distributed)."""
     out = Path(out)
     for required in ("train", "valid"):  # say so before any work
@@ -94,16 +94,15 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
     ood = [s for s in OOD_SPLITS if ds.splits.get(s) and all(e.label is not None for e in ds.split(s))]
     train_tasks = [e.task for e in ds.split("train")]
 
-    def models(variant, on_epoch=None):  # (seed, model, history) of each seed, in order
-        return trained(dataclasses.replace(preset.decoder, variant=variant), preset.train, tables["train"],
-                       tables["valid"], train_tasks, seeds, parallel=parallel_seeds, device=pool.device,
-                       desc=VARIANT_NAMES[variant], pool=pool, precision=precision, group=group,
+    def models(on_epoch=None):  # (decoder, seed, model, history) of each variant's seeds, in order
+        jobs = [(dataclasses.replace(preset.decoder, variant=v), seed, VARIANT_NAMES[v]) for v in variants for seed in seeds]
+        return trained(jobs, preset.train, tables["train"], tables["valid"], train_tasks, parallel=parallel_seeds,
+                       device=pool.device, pool=pool, precision=precision, group=group,
                        progress=progress and (group is None or group.main), on_epoch=on_epoch)
 
     if group is not None and not group.main:  # the same models, in the same order; process 0 writes
-        for variant in variants:
-            for _ in models(variant):
-                pass
+        for _ in models():
+            pass
         return {}
     log.info(f"device: {describe(pool.device, precision)}"
              + (f" × {group.world} processes (torchrun)" if group is not None else ""))
@@ -123,14 +122,16 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                "seeds": list(seeds), "models": {}}
     with writing(out / "metrics.jsonl"):
         epochs = EpochLog(out, log_to)
+    results = None
     try:
         test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
+        results = models(lambda variant, seed: _logged(epochs, variant, seed))
         for variant in variants:
             decoder = dataclasses.replace(preset.decoder, variant=variant)
             vpreset = dataclasses.replace(preset, decoder=decoder)
             vdir = out if variant == variants[0] else out / variant
             runs = []
-            for seed, model, hist in models(variant, lambda seed, variant=variant: _logged(epochs, variant, seed)):
+            for _, seed, model, hist in (next(results) for _ in seeds):
                 tcfg = dataclasses.replace(preset.train, seed=seed)
                 run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
                        "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"],
@@ -178,6 +179,8 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                 entry["held_out"] = {s: held_out_summary([r["held_out"][s] for r in runs]) for s in ood}
             summary["models"][variant] = entry
     finally:
+        if results is not None:
+            results.close()  # stops the workers of an interrupted run
         epochs.close()
     if test_eps and "contrastive" in variants:
         summary["comparisons"] = paired_comparisons(test_probs, [e.label for e in test_eps], variants, seeds)

@@ -1,7 +1,9 @@
-"""The seeds of a run trained one after another, or side by side (`spom train --parallel-seeds`):
-one worker process per CUDA device, or on CPUs one per thread the run has (--threads; each
-worker then runs torch on its share). A seed's model is the same wherever it trains (fit is seeded);
-results come back in seed order, each with the epoch records the run's log writes.
+"""The models of a run (each variant's seeds) trained one after another, or side by side (`spom
+train --parallel-seeds`): one worker process per CUDA device, or on CPUs one per thread the run
+has (--threads; each worker then runs torch on its share: one thread each on 2 cores, where a
+model's small matrices gain nothing from a second thread). A model is the same wherever it
+trains at the same thread count (fit is seeded); results come back in job order, each with the
+epoch records the run's log writes.
 
 The feature tables go to the workers without copies: in-memory tensors through shared memory
 (torch.multiprocessing), stored ones by path (features/store.py).
@@ -46,38 +48,43 @@ def _fit_in_worker(threads: int, device: str, args: tuple, kwargs: dict):
     return model.cpu().state_dict(), hist, records
 
 
-def trained(decoder, cfg, train, valid, tasks, seeds, *, parallel: bool, device, desc, pool=None,
+def trained(jobs, cfg, train, valid, tasks, *, parallel: bool, device, pool=None,
             precision="fp32", progress=True, on_epoch=None, group=None):
-    """(seed, model, history) for each seed, in order. on_epoch(seed) gives the epoch callback of
-    that seed's model: called as each epoch ends when training here, after the model comes back
-    from a worker otherwise. group: this process's share of torchrun's (spom.distributed)."""
+    """(decoder, seed, model, history) for each job (decoder, seed, desc) of a run, in order.
+    on_epoch(variant, seed) gives the epoch callback of that model: called as each epoch ends
+    when training here, after the model comes back from a worker otherwise. In parallel, every
+    job is queued at once, so a worker that finishes one variant's seeds starts the next
+    variant's. group: this process's share of torchrun's (spom.distributed)."""
     if parallel:
         check_parallel(cfg, group)
-    if not parallel or len(seeds) < 2:
-        for seed in seeds:
+    if not parallel or len(jobs) < 2:
+        for decoder, seed, desc in jobs:
             model, hist = fit(decoder, dataclasses.replace(cfg, seed=seed), train, valid, tasks, progress,
                               desc=f"{desc} seed {seed}", pool=pool, device=device, precision=precision,
-                              on_epoch=on_epoch(seed) if on_epoch else None, group=group)
-            yield seed, model, hist
+                              on_epoch=on_epoch(decoder.variant, seed) if on_epoch else None, group=group)
+            yield decoder, seed, model, hist
         return
     import torch.multiprocessing as mp
 
     from spom.train import make_model
 
-    devices = workers_for(device, len(seeds))
+    devices = workers_for(device, len(jobs))
     threads = max(1, torch.get_num_threads() // len(devices)) if device.type == "cpu" else torch.get_num_threads()
-    with ProcessPoolExecutor(len(devices), mp_context=mp.get_context("spawn")) as workers:
-        jobs = [workers.submit(_fit_in_worker, threads, str(devices[i % len(devices)]),
-                               (decoder, dataclasses.replace(cfg, seed=seed), train, valid, tasks, False),
-                               {"desc": f"{desc} seed {seed}", "precision": precision})
-                for i, seed in enumerate(seeds)]
-        for seed, job in zip(seeds, jobs):
-            state, hist, records = job.result()
+    workers = ProcessPoolExecutor(len(devices), mp_context=mp.get_context("spawn"))
+    try:
+        futures = [workers.submit(_fit_in_worker, threads, str(devices[i % len(devices)]),
+                                  (decoder, dataclasses.replace(cfg, seed=seed), train, valid, tasks, False),
+                                  {"desc": f"{desc} seed {seed}", "precision": precision})
+                   for i, (decoder, seed, desc) in enumerate(jobs)]
+        for (decoder, seed, _), future in zip(jobs, futures):
+            state, hist, records = future.result()
             model = make_model(decoder, train)
             model.load_state_dict(state)
             model.to(device).eval()
             if on_epoch:
-                write = on_epoch(seed)
+                write = on_epoch(decoder.variant, seed)
                 for record in records:
                     write(record)
-            yield seed, model, hist
+            yield decoder, seed, model, hist
+    finally:  # on an error or an early stop, the jobs not yet started are dropped
+        workers.shutdown(cancel_futures=True)

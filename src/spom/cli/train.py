@@ -31,7 +31,7 @@ def register(sub) -> None:
                     help="one model per seed; the best on validation is kept (default: %(default)s)")
     tr.add_argument("--parallel-seeds", action="store_true",
                     help="train the seeds side by side: a worker process per CUDA device, or per CPU thread "
-                         "(--threads); the same models as one after another")
+                         "(--threads); the same models as one after another at the workers' thread count")
     tr.add_argument("--slots", default=None, help="ablation: keep only these of sr,ar,nr (e.g. sr,ar)")
     tr.add_argument("--sr", default=None, help="ablation: the SR sources, e.g. clip-rn101:grid,vit-b16-in21k:cls")
     tr.add_argument("--unfreeze", nargs="*", default=None, metavar="BACKBONE",
