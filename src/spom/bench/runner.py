@@ -129,8 +129,7 @@ def _result(test, probs, correct, report: dict, sensitivity: dict | None, extra:
 def run_model(bench: Bench, preset, row: Row, seed: int) -> dict:
     from spom.evaluate import episode_report, instruction_sensitivity
     from spom.experiment import cost_warning
-    from spom.seeds import trained
-    from spom.train import predict_logits, probs_from_logits, projected_seconds
+    from spom.train import fit, predict_logits, probs_from_logits, projected_seconds
 
     ds = bench.ds
     if preset.train.unfreeze:
@@ -145,10 +144,9 @@ def run_model(bench: Bench, preset, row: Row, seed: int) -> dict:
         raise NotRun(f"would train {'at least' if at_least else 'about'} {_duration(projected)} a seed on "
                      f"{pool.device} (a step of {4 if at_least else cfg.batch_size} episodes took {step_s:.1f} s), "
                      f"over --max-cell-minutes {bench.max_cell_minutes:g}; run it on a GPU or raise the limit")
-    ((_, model, hist),) = trained(preset.decoder, preset.train, tables["train"], tables["valid"],
-                                  [e.task for e in ds.split("train")], [seed], parallel=False, device=pool.device,
-                                  desc=f"{row.name} seed {seed}", pool=pool, precision=bench.precision,
-                                  progress=bench.progress)
+    model, hist = fit(preset.decoder, cfg, tables["train"], tables["valid"], [e.task for e in ds.split("train")],
+                      bench.progress, desc=f"{row.name} seed {seed}", pool=pool, device=pool.device,
+                      precision=bench.precision)
     test = ds.split("test")
     probs = probs_from_logits(predict_logits(model, tables["test"], precision=bench.precision), hist["temperature"])
     sens = instruction_sensitivity(model, tables["test"], [e.task for e in test], hist["temperature"], THRESHOLD,
