@@ -250,3 +250,13 @@ def test_extra_cameras_add_training_views_of_the_same_rollouts(built, tmp_path):
         assert np.abs(np.asarray(Image.open(v.before), float) - np.asarray(Image.open(e.before), float)).mean() > 10
     assert {k: v for k, v in files(grown).items() if not k.startswith("train/") and k.endswith(".jpg")} == \
         {k: v for k, v in files(built).items() if not k.startswith("train/") and k.endswith(".jpg")}
+
+
+def test_a_new_simulation_prints_nothing_to_stdout(capfd):
+    """PyBullet prints its connection options from C at every new simulation, one per episode
+    (the demo's 150 SP-Panda episodes gave its output 450 such lines); they are silenced, and
+    what Python prints afterwards still comes through."""
+    TaskEnv("reach", 32).close()
+    print("after")
+    out, _ = capfd.readouterr()
+    assert "argv[" not in out and out.endswith("after\n")

@@ -4,8 +4,12 @@ from named fixed cameras."""
 
 from __future__ import annotations
 
+import ctypes
 import importlib.util
+import os
+import sys
 import warnings
+from contextlib import contextmanager
 from typing import Callable
 
 import numpy as np
@@ -44,6 +48,22 @@ def require_simulator() -> None:
         raise SpomError(NO_SIMULATOR)
 
 
+@contextmanager
+def _c_stdout_silenced():
+    """File descriptor 1 to /dev/null while the block runs (C code's printf included; its
+    buffer is flushed before the descriptor is restored)."""
+    sys.stdout.flush()
+    saved, devnull = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        ctypes.CDLL(None).fflush(None)
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
 def quiet_simulator() -> None:
     """No gymnasium / panda-gym warning noise."""
     warnings.simplefilter("ignore")
@@ -64,7 +84,8 @@ class TaskEnv:
         from spom.data.panda.experts import EXPERTS
 
         self.task, self.size, self.p = task, size, pybullet
-        self.env = getattr(envs, TASKS[task])(render_mode="rgb_array", control_type="ee", renderer="Tiny")
+        with _c_stdout_silenced():  # PyBullet prints its connection options (argv[i]=...) from C
+            self.env = getattr(envs, TASKS[task])(render_mode="rgb_array", control_type="ee", renderer="Tiny")
         self.sim = self.env.sim
         self.client = self.sim.physics_client
         self.bodies = dict(self.sim._bodies_idx)
