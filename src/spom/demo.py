@@ -51,7 +51,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     if epochs:
         preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs))
     # On CPUs, the nine models train side by side, one thread each: these small models run no
-    # faster on two threads than on one (benchmarks/bench_training.py), so two cores train two.
+    # faster on two threads than on one (benchmarks/bench_seeds.py), so two cores train two.
     parallel = resolve_device(device).type == "cpu" and torch.get_num_threads() > 1
     summary = train_run(ds, out, preset, seeds=seeds,
                         variants=("contrastive", "after_only", "instruction_only"), cache_dir=out / "cache",

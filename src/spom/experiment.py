@@ -122,10 +122,9 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                "seeds": list(seeds), "models": {}}
     with writing(out / "metrics.jsonl"):
         epochs = EpochLog(out, log_to)
-    results = None
+    results = models(lambda variant, seed: _logged(epochs, variant, seed))  # a generator: nothing trains yet
     try:
         test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
-        results = models(lambda variant, seed: _logged(epochs, variant, seed))
         for variant in variants:
             decoder = dataclasses.replace(preset.decoder, variant=variant)
             vpreset = dataclasses.replace(preset, decoder=decoder)
@@ -179,8 +178,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                 entry["held_out"] = {s: held_out_summary([r["held_out"][s] for r in runs]) for s in ood}
             summary["models"][variant] = entry
     finally:
-        if results is not None:
-            results.close()  # stops the workers of an interrupted run
+        results.close()  # stops the workers of an interrupted run
         epochs.close()
     if test_eps and "contrastive" in variants:
         summary["comparisons"] = paired_comparisons(test_probs, [e.label for e in test_eps], variants, seeds)
