@@ -2,7 +2,10 @@
 
     pipeline   encode_cached(JPEG paths, fresh FeatureCache): hash the file bytes, decode,
                normalise, forward, float16, write one cache entry per image
-    bare       the network alone (bb.net.extract_features) on the same images, already preprocessed
+    bare       the network alone (bb.run: the folded copy encode uses) on the same images, already
+               preprocessed
+    unfolded   the network as loaded (bb.forward_batch, the fine-tuning path): what folding the
+               batch norms into the convolutions and channels-last memory save
     all hits   encode_cached again on the same cache: every entry read back, no forward
 
 The machine is shared and its load swings within seconds, so the comparison is made batch by
@@ -53,19 +56,26 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
 
     def bare(b):
         with torch.inference_mode():
-            bb.net.extract_features(x[b:b + BATCH])
+            bb.run(x[b:b + BATCH])
 
-    bare(0), bb.encode(decoded[:BATCH])  # warm-up: first calls build kernels, allocate
-    t_bare, t_pipe, t_hits = [], [], []
+    def unfolded(b):
+        with torch.inference_mode():
+            bb.forward_batch(x[b:b + BATCH])
+
+    bare(0), unfolded(0), bb.encode(decoded[:BATCH])  # warm-up: first calls build kernels, allocate
+    t_bare, t_unfolded, t_pipe, t_hits = [], [], [], []
     for r in range(rounds):
         cache = FeatureCache(tmp / f"cache{r}")
         for b in range(0, n, BATCH):
             chunk = paths[b:b + BATCH]
             t_bare.append(timed(bare, b)[0])
+            t_unfolded.append(timed(unfolded, b)[0])
             t_pipe.append(timed(encode_cached, bb, chunk, cache, BATCH, False)[0])
             t_hits.append(timed(encode_cached, bb, chunk, cache, BATCH, False)[0])
-        assert cache.stats["misses"] == n and cache.stats["hits"] == n, cache.stats
+        # the second pass reads back what the first wrote: counted as reused, not as hits
+        assert cache.stats["misses"] == n and cache.stats["reused"] == n, cache.stats
     ratios = [p / b for p, b in zip(t_pipe, t_bare)]
+    speedups = [u / b for u, b in zip(t_unfolded, t_bare)]
 
     # Each pipeline step on its own, per image (ms), same images.
     sample = bb.encode(decoded[:1])
@@ -84,7 +94,9 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
     ips = lambda ts: BATCH / median(ts)  # noqa: E731
     rows = [("images (224×224 JPEG) × passes", f"{n} × {rounds}"),
             ("backbone load (s)", load_s),
-            ("bare extract_features (images/s)", ips(t_bare)),
+            ("bare: folded network, run (images/s)", ips(t_bare)),
+            ("unfolded network, forward_batch (images/s)", ips(t_unfolded)),
+            ("unfolded / folded time (median ratio)", median(speedups)),
             ("pipeline, cold cache (images/s)", ips(t_pipe)),
             ("pipeline, all cache hits (images/s)", ips(t_hits)),
             ("pipeline / bare time (median ratio)", median(ratios)),
@@ -94,10 +106,11 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
     rows += [(f"  step: {k} (ms/image)", v) for k, v in step_ms.items()]
     data = {"images": n, "passes": rounds, "batch_size": BATCH, "backbone": bb.id,
             "backbone_load_s": load_s,
-            "batch_s": {"bare": t_bare, "pipeline_cold": t_pipe, "pipeline_hits": t_hits},
-            "images_per_s": {"bare": ips(t_bare), "pipeline_cold": ips(t_pipe),
+            "batch_s": {"bare": t_bare, "unfolded": t_unfolded, "pipeline_cold": t_pipe, "pipeline_hits": t_hits},
+            "images_per_s": {"bare": ips(t_bare), "unfolded": ips(t_unfolded), "pipeline_cold": ips(t_pipe),
                              "pipeline_hits": ips(t_hits)},
-            "pipeline_over_bare_median": median(ratios), "step_ms_per_image": step_ms}
+            "pipeline_over_bare_median": median(ratios), "unfolded_over_folded_median": median(speedups),
+            "step_ms_per_image": step_ms}
     report("features", rows, data, started, quick)
 
 
