@@ -100,7 +100,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
                         if k in entry} for name, entry in summary["models"].items()},
               "comparisons": summary["comparisons"],
               "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},
-              "timing_s": {"data": round(t_data, 1), "total": round(time.time() - t0, 1)}}
+              "timing_s": {"data": round(t_data, 1), **summary["timing_s"], "total": round(time.time() - t0, 1)}}
     atomic_write_json(out / "report.json", report)
     print(f"wrote {out / 'report.json'} and {out / 'checkpoint'} in {time.time() - t0:.0f} s")
     return report

@@ -4,6 +4,7 @@ per (variant, seed), each selected on validation and evaluated on test; mean ± 
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +82,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
         device = group.device
     if parallel_seeds:  # said before any work
         check_parallel(preset.train, group)
+    started = time.time()
     pool = BackbonePool(preset.representation, preset.train.unfreeze, device=device, precision=precision)
     if preset.train.unfreeze:
         pool.check_fine_tunable()
@@ -90,6 +92,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
         tables, pool, cache = load_tables(ds, preset, cache_dir, ("train", "valid", "test") + OOD_SPLITS,
                                           progress=progress and (group is None or group.main),
                                           pool=pool, features_in=features_in)
+    t_features = time.time() - started
     # held-out splits (cameras, tasks, platform training never saw): reported beside test
     ood = [s for s in OOD_SPLITS if ds.splits.get(s) and all(e.label is not None for e in ds.split(s))]
     train_tasks = [e.task for e in ds.split("train")]
@@ -182,6 +185,8 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
         epochs.close()
     if test_eps and "contrastive" in variants:
         summary["comparisons"] = paired_comparisons(test_probs, [e.label for e in test_eps], variants, seeds)
+    # features: every split's, computed or read back; models: training, evaluating and saving them
+    summary["timing_s"] = {"features": round(t_features, 1), "models": round(time.time() - started - t_features, 1)}
     atomic_write_json(out / "train_report.json", summary)
     return summary
 
