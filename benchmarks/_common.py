@@ -20,6 +20,13 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT_DIR = ROOT / "runs" / "bench"
 
 
+# The paper's λ-representation (docs/paper.md; presets/paper.toml's sources): source → (tokens, width).
+PAPER_IMAGE = {"vit-b16-in21k:cls": (1, 768), "dinov2-large:cls": (1, 1024), "clip-rn101:grid": (196, 1024),
+               "clip-rn101:pooled": (1, 512), "nr:openai-embed:text-embedding-3-large:pooled": (1, 3072),
+               "nr:bert-base-uncased@128:pooler": (1, 768)}
+PAPER_TEXT = {"clip-rn101-text:pooled": (1, 512), "openai-embed:text-embedding-ada-002:pooled": (1, 1536),
+              "bert-base-uncased:pooler": (1, 768)}
+
 def parse_args(description: str) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--quick", action="store_true", help="tiny sizes, only to check the script runs")

@@ -35,11 +35,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import median, report
+from _common import PAPER_IMAGE, PAPER_TEXT, median, report
 
-PAPER_IMAGE = {"vit:cls": (1, 768), "dinov2:cls": (1, 1024), "clip:grid": (196, 1024), "clip:pooled": (1, 512),
-               "nr:text-embedding-3-large": (1, 3072), "nr:bert:pooler": (1, 768)}
-PAPER_TEXT = {"clip:text": (1, 512), "text-embedding-ada-002": (1, 1536), "bert:pooler": (1, 768)}
 N_VALID, N_INSTRUCTIONS, CHUNK = 256, 54, 128
 
 

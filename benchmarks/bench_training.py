@@ -12,6 +12,10 @@ Then the paper-size decoder's training step (d 512, 4+4 layers, FF 2048; the pap
 tokens and 3 language tokens at their real widths, random inputs; batch 32, forward + backward
 + Adam step) with cross-attention (the public code) and with self-attention (the ablation).
 
+Then the grounding hinge's second asking of each success: an offline-preset training step at
+batch 32 + 12 pair rows (the demo's share of successes left true) with the pairs' images sent
+through the image side again vs once (image_rows: LambdaRepformer.forward).
+
 Last, the cost of `--unfreeze`: an offline-preset training step at batch 32 on cached features
 vs the same step fine-tuning EfficientNet-Lite0 on 224×224 pixels (64 images a step).
 
@@ -25,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import median, parse_args, report, synthetic_dataset, timed
+from _common import PAPER_IMAGE, PAPER_TEXT, median, parse_args, report, synthetic_dataset, timed
 
 from spom.data.layout import read_dataset
 from spom.experiment import resolve_representation
@@ -36,11 +40,6 @@ from spom.representation import TokenLayout
 from spom.representation.assemble import episode_features
 from spom.representation.pool import BackbonePool
 from spom.train import fit, make_optimizer
-
-# The paper's λ-representation (docs/paper.md): source → (tokens, width).
-PAPER_IMAGE = {"vit:cls": (1, 768), "dinov2:cls": (1, 1024), "clip:grid": (196, 1024), "clip:pooled": (1, 512),
-               "nr:text-embedding-3-large": (1, 3072), "nr:bert:pooler": (1, 768)}
-PAPER_TEXT = {"clip:text": (1, 512), "text-embedding-ada-002": (1, 1536), "bert:pooler": (1, 768)}
 
 
 def finetune_steps(batch: int, rounds: int) -> dict:
@@ -120,6 +119,31 @@ def decoder_steps(batch: int, rounds: int) -> dict:
             "step_median_s": {a: median(t) for a, t in times.items()}}
 
 
+def grounding_steps(batch: int, pairs: int, rounds: int) -> dict:
+    """Forward + backward seconds of the offline λ-Repformer on batch + pairs instructions, the
+    pairs' images repeated vs shared through image_rows, interleaved."""
+    import torch
+
+    preset, g = get_preset("offline"), torch.Generator().manual_seed(0)
+    image, text = {"efficientnet-lite0:pooled": (1, 1280), "efficientnet-lite0:grid": (49, 112)}, \
+        {"minilm-l6:tokens": (16, 384), "minilm-l6:pooled": (1, 384)}
+    model = LambdaRepformer(preset.decoder, TokenLayout.from_shapes(image, text)).train()
+    before, after = ({s: torch.randn(batch, *shape, generator=g) for s, shape in image.items()} for _ in range(2))
+    texts = {s: torch.randn(batch + pairs, *shape, generator=g) for s, shape in text.items()}
+    mask = torch.ones(batch + pairs, 17, dtype=torch.bool)
+    rows = torch.cat([torch.arange(batch), torch.arange(pairs)])
+    steps = {"repeated": lambda: model({k: t[rows] for k, t in before.items()}, {k: t[rows] for k, t in after.items()},
+                                       texts, mask).sum().backward(),
+             "shared": lambda: model(before, after, texts, mask, rows).sum().backward()}
+    for step in steps.values():
+        step()  # warm-up
+    times = {a: [] for a in steps}
+    for _ in range(rounds):
+        for a, step in steps.items():
+            times[a].append(timed(step)[0])
+    return {"batch": batch, "pairs": pairs, "step_s": times, "step_median_s": {a: median(t) for a, t in times.items()}}
+
+
 def main():
     args = parse_args(__doc__.splitlines()[0])
     started = time.perf_counter()
@@ -151,6 +175,7 @@ def main():
 
     dec = decoder_steps(2 if args.quick else 32, 1 if args.quick else 3)
     ft = finetune_steps(2 if args.quick else 32, 1 if args.quick else 3)
+    gr = grounding_steps(32, 12, 3 if args.quick else 30)
     ft_ratio = ft["step_median_s"]["unfrozen"] / ft["step_median_s"]["frozen"]
     n = counts["train"]
     rows = [("train / valid episodes", f"{n} / {counts['valid']}"), ("rounds", rounds),
@@ -169,6 +194,9 @@ def main():
             ("paper decoder, self / cross step", dec["step_median_s"]["self"] / dec["step_median_s"]["cross"]),
             ("paper decoder, cross: 150 SP-RT-1 epochs (h)",
              150 * 11915 / dec["batch"] * dec["step_median_s"]["cross"] / 3600),
+            ("hinge pairs' images repeated: step, 32 + 12 rows (s)", gr["step_median_s"]["repeated"]),
+            ("hinge pairs' images shared: step, 32 + 12 rows (s)", gr["step_median_s"]["shared"]),
+            ("repeated / shared step", gr["step_median_s"]["repeated"] / gr["step_median_s"]["shared"]),
             (f"offline step at batch {ft['batch']}, frozen (s)", ft["step_median_s"]["frozen"]),
             (f"offline step at batch {ft['batch']}, unfrozen EfficientNet (s)", ft["step_median_s"]["unfrozen"]),
             ("unfrozen / frozen step", ft_ratio),
@@ -179,7 +207,7 @@ def main():
             "epoch_recompute_s": t_recompute, "recompute_over_cached": ratios,
             "epoch_cached_median_s": median(t_cached), "epoch_recompute_median_s": median(t_recompute),
             "recompute_over_cached_median": median(ratios), "paper_decoder_training_step": dec,
-            "offline_finetune_step": ft}
+            "grounding_pairs_step": gr, "offline_finetune_step": ft}
     report("training", rows, data, started, args.quick)
 
 

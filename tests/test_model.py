@@ -52,6 +52,25 @@ def test_variants_give_two_logits_and_ignore_padding(variant):
     assert changed == (variant == "contrastive")  # only the λ-Repformer looks at the before image
 
 
+@pytest.mark.parametrize("variant", ["contrastive", "after_only", "instruction_only", "single_stream"])
+def test_image_rows_ask_one_image_pair_several_instructions(variant):
+    """Training's grounding hinge asks a success again with a swapped instruction: with
+    image_rows, the image side runs once per pair and each instruction is decided on its row,
+    the same logits as repeating the images."""
+    cfg = dataclasses.replace(get_preset("offline").decoder, variant=variant)
+    torch.manual_seed(0)
+    m = LambdaRepformer(cfg, TokenLayout.from_shapes(IMAGE, TEXT)).eval()
+    before, after, _, _ = _inputs(b=3)
+    _, _, texts, mask = _inputs(b=5)
+    rows = torch.tensor([0, 1, 2, 0, 2])  # samples 0 and 2 asked a second instruction
+    repeated = m({k: t[rows] for k, t in before.items()}, {k: t[rows] for k, t in after.items()}, texts, mask)
+    shared = m(before, after, texts, mask, rows)
+    assert shared.shape == (5, 2)
+    torch.testing.assert_close(shared, repeated, atol=1e-5, rtol=1e-5)
+    if variant != "instruction_only":  # the rows matter: another pairing gives other logits
+        assert not torch.allclose(m(before, after, texts, mask, torch.tensor([0, 1, 2, 1, 0])), repeated, atol=1e-4)
+
+
 def test_explicit_difference_adds_a_change_signal_to_stage_one():
     import dataclasses
 

@@ -196,9 +196,8 @@ def test_the_grounding_objective_pairs_true_successes_with_swapped_instructions(
     assert on.grounding_margin == 1.0
     for (idx, instr), target, pairs in epoch_batches(train, on, np.random.default_rng(0), candidates):
         n = len(target)
-        assert len(idx) == n + len(pairs) and bool((target[pairs] == 1).all())
+        assert len(idx) == n and len(instr) == n + len(pairs) and bool((target[pairs] == 1).all())
         assert all(int(instr[n + k]) in candidates[int(idx[p])] for k, p in enumerate(pairs))
-        assert bool((idx[n:] == idx[pairs]).all())
 
     def swapped_validation_accuracy(cfg):  # on the validation successes asked with the other instruction
         model, _ = fit(preset.decoder, cfg, train, valid, tasks, progress=False)

@@ -220,8 +220,9 @@ def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generato
     """One epoch's batches in training order: (sample indices, instruction indices), targets,
     pairs. A fraction cfg.swap_augment of the successes get one of their swap candidates'
     instructions and the label failure. With grounding, the successes left true (rows `pairs`)
-    come again after the batch's own rows (row len(targets) + k pairs with row pairs[k]), each with
-    one of its swap candidates' instructions."""
+    are asked again after the batch's own rows (instruction len(targets) + k asks of sample
+    pairs[k]), each with one of its swap candidates' instructions: n samples, n + len(pairs)
+    instructions (the model's image_rows: image_rows(n, pairs))."""
     order = torch.from_numpy(rng.permutation(len(train)))
     out = []
     for start in range(0, len(order), cfg.batch_size):
@@ -240,10 +241,14 @@ def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generato
             pairs = torch.tensor([j for j, i in enumerate(idx.tolist()) if target[j] == 1 and candidates[i]],
                                  dtype=torch.long)
             swapped = [candidates[i][rng.integers(len(candidates[i]))] for i in idx[pairs].tolist()]
-            idx = torch.cat([idx, idx[pairs]])
             instr = torch.cat([instr, torch.tensor(swapped, dtype=instr.dtype)])
         out.append(((idx, instr), target, pairs))
     return out
+
+
+def image_rows(n: int, pairs: torch.Tensor) -> torch.Tensor | None:
+    """The image row of each instruction of an epoch_batches batch: its own, then the pairs'."""
+    return torch.cat([torch.arange(n), pairs]) if len(pairs) else None
 
 
 def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: TrainConfig,
@@ -257,14 +262,15 @@ def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: Train
 
 
 def _process_share(batch, group):
-    """This process's part of an epoch_batches batch: its contiguous slice of the batch's rows,
-    then the pair rows of the successes in it (renumbered into the slice)."""
+    """This process's part of an epoch_batches batch: its contiguous slice of the batch's samples
+    and their instructions, then the pair instructions of the successes in it (renumbered into
+    the slice)."""
     (idx, instr), target, pairs = batch
     n = len(target)
     mine = group.share(n)
     keep = torch.tensor([k for k, p in enumerate(pairs.tolist()) if mine.start <= p < mine.stop], dtype=torch.long)
-    rows = torch.cat([torch.arange(n)[mine], n + keep])
-    return (idx[rows], instr[rows]), (target, mine), (pairs[keep] - mine.start, len(pairs))
+    return (idx[mine], torch.cat([instr[:n][mine], instr[n + keep]])), (target, mine), \
+        (pairs[keep] - mine.start, len(pairs))
 
 
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
@@ -305,8 +311,10 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
         if group is not None:  # this process's slice of each batch (every slice non-empty)
             batches = [_process_share(b, group) for b in batches if len(b[1]) >= group.world]
         for ((idx, _), target, pairs), inputs in prefetched(batches, lambda b: train.batch(*b[0])):
+            pair_rows = pairs if group is None else pairs[0]
+            rows = image_rows(len(idx), pair_rows)
             with autocast(device, precision):
-                logits = model(*on_device(inputs, device))
+                logits = model(*on_device(inputs, device), None if rows is None else rows.to(device))
                 if group is None:
                     n = len(target)
                     loss = F.cross_entropy(logits[:n].float(), target.to(device), weight=weights)

@@ -277,12 +277,16 @@ class LambdaRepformer(PretrainedModel):
                 before[slot.key], after[slot.key] = t[:n], t[n:]
         return before, after
 
-    def forward(self, before: dict, after: dict, texts: dict, text_mask: torch.Tensor) -> torch.Tensor:
-        """Returns logits B×2 (index 1 = success). before/after: slot key → B×T×D (and pixels of
-        fine-tuned backbones); texts: language source → B×L×D; text_mask: B×L, True = real token."""
+    def forward(self, before: dict, after: dict, texts: dict, text_mask: torch.Tensor,
+                image_rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Returns logits B×2 (index 1 = success). before/after: slot key → N×T×D (and pixels of
+        fine-tuned backbones); texts: language source → B×L×D; text_mask: B×L, True = real token.
+        image_rows: the image row (of N) each of the B instructions is asked of; None: row i for
+        instruction i (N = B). An image pair asked twice (training's grounding hinge) then goes
+        through the image side (projections, stage 1: neither sees the instruction) once."""
         if self.backbones:
             before, after = self._tuned_slots(before, after)
-        return self.decide(self.context(before, texts, text_mask), after)
+        return self.decide(self.context(before, texts, text_mask), after, image_rows)
 
     def context(self, before: dict, texts: dict, text_mask: torch.Tensor, memories: bool = False) -> dict:
         """What does not depend on the after image: the projected instruction and λ(before); with
@@ -300,19 +304,24 @@ class LambdaRepformer(PretrainedModel):
                 ctx["memory_language"] = self.align.encoder(ctx["lang"], src_key_padding_mask=ctx["pad"])
         return ctx
 
-    def decide(self, ctx: dict, after: dict) -> torch.Tensor:
-        """Logits for the after image's slots, given context(before, instruction)."""
+    def decide(self, ctx: dict, after: dict, image_rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits for the after image's slots, given context(before, instruction) (image_rows: forward's)."""
         lang, pad = ctx["lang"], ctx["pad"]
+
+        def per_instruction(h):  # image-side rows → one per instruction
+            return h if image_rows is None else h[image_rows]
+
         if self.single is not None:
-            return self.head(self.single([ctx["hb"], self.image(after), lang], [None, None, pad]))
+            return self.head(self.single([per_instruction(ctx["hb"]), per_instruction(self.image(after)), lang],
+                                         [None, None, pad]))
         if self.cfg.variant == "contrastive":
             hb, ha = ctx["hb"], self.image(after)
             if self.difference is not None:
                 ha = ha + self.difference(ha - hb)
-            h = _attend(self.contrast, hb, ha, memory=ctx.get("memory_before"))
+            h = per_instruction(_attend(self.contrast, hb, ha, memory=ctx.get("memory_before")))
             h_pad = None
         elif self.cfg.variant == "after_only":
-            h, h_pad = self.image(after), None
+            h, h_pad = per_instruction(self.image(after)), None
         else:
             h, h_pad = lang, pad
         h = _attend(self.align, lang, h, pad, h_pad, memory=ctx.get("memory_language"))

@@ -49,7 +49,8 @@ class FeatureTable:
         return len(self.instr_idx)
 
     def batch(self, idx: torch.Tensor, instr: torch.Tensor | None = None):
-        """The model's inputs for samples idx (optionally with other instructions)."""
+        """The model's inputs for samples idx, asked their own instructions or `instr` (as many,
+        or more with the model's image_rows: LambdaRepformer.forward)."""
         instr = self.instr_idx[idx] if instr is None else instr
         return ({k: t[idx] for k, t in self.before.items()}, {k: t[idx] for k, t in self.after.items()},
                 {k: t[instr] for k, t in self.texts.items()}, self.text_mask[instr])
