@@ -46,9 +46,11 @@ def make_images(rng, success: bool, size: int = 48):
 
 
 def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), seed: int = 0,
-                    narratives: bool = False, frames: bool = False, source: str = "synthetic"):
+                    narratives: bool = False, frames: bool = False, source: str = "synthetic",
+                    new_frames: bool = False):
     """frames: validation and test episodes get 4 frames (a success turns at frame 2) and
-    success_frame, as SP-MW builds them."""
+    success_frame, as SP-MW builds them; copies of before / after, or with new_frames images of
+    their own (each frame a little noise away), as a real video's."""
     rng = np.random.default_rng(seed)
     n = 0
     with DatasetWriter(root) as w:
@@ -67,6 +69,8 @@ def write_synthetic(root, counts=(("train", 24), ("valid", 8), ("test", 8)), see
                 if video:
                     extra["success_frame"] = 2 if success else None
                 fs = ([before, before, after, after] if success else [before] * 4) if video else ()
+                if new_frames:
+                    fs = [np.clip(f.astype(int) + rng.integers(-3, 4, f.shape), 0, 255).astype(np.uint8) for f in fs]
                 w.write(f"episode{n}", split, TASKS[task][(i // 2) % 2], before, after, success, extra, frames=fs)
                 n += 1
     return root

@@ -130,6 +130,38 @@ def test_an_empty_cache_counts_no_hits(synthetic_dataset, tmp_path, caplog):
     assert line.startswith("features: 0 cache hits,") and "reused within this run" in line
 
 
+def test_a_run_computes_every_feature_before_its_first_model(tmp_path, monkeypatch):
+    """The validation videos' frames (the stream's rule is chosen on them, for every model) are
+    encoded in the features phase, so models training side by side never share the CPU with
+    feature extraction; choosing the rule then reads them back."""
+    from conftest import tiny_preset, write_synthetic
+    from spom import seeds
+    from spom.data.layout import read_dataset
+    from spom.experiment import train_run
+    from spom.features import extract
+
+    ds = read_dataset(write_synthetic(tmp_path / "data", frames=True, new_frames=True))
+    assert any(e.frames for e in ds.split("valid"))
+    events = []
+    encode, fit = extract.run_prepared, seeds.fit
+
+    def counted_encode(*a, **k):
+        events.append("encode")
+        return encode(*a, **k)
+
+    def counted_fit(*a, **k):
+        events.append("fit")
+        return fit(*a, **k)
+
+    monkeypatch.setattr(extract, "run_prepared", counted_encode)
+    monkeypatch.setattr(seeds, "fit", counted_fit)
+    summary = train_run(ds, tmp_path / "run", tiny_preset(epochs=1), seeds=(0, 1), cache_dir=tmp_path / "c",
+                        progress=False)
+    assert events.count("fit") == 2 and "encode" in events
+    assert "encode" not in events[events.index("fit"):]
+    assert summary["models"]["contrastive"]["runs"][0]["seed"] == 0
+
+
 def test_entries_do_not_depend_on_what_an_earlier_run_left(tmp_path, effnet):
     """A backbone's output moves in the last bits with its batch's other members (EfficientNet
     on this CPU: ~1e-5), so a run that finds part of its features cached (a killed run left some)

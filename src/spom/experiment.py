@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from spom.atomic import atomic_write_json, copy_dir, writing
 from spom.data.layout import OOD_SPLITS, Dataset, fingerprint
@@ -92,6 +93,14 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
         tables, pool, cache = load_tables(ds, preset, cache_dir, ("train", "valid", "test") + OOD_SPLITS,
                                           progress=progress and (group is None or group.main),
                                           pool=pool, features_in=features_in)
+        # the validation videos' frames too (choose_stream_confirm reads them for every model):
+        # now, rather than beside the training of models running side by side
+        if stream_frames(preset, ds.split("valid")) and not preset.train.unfreeze:  # fine-tuned: pixels, not cached
+            from spom.video import frame_table
+
+            for e in tqdm([e for e in ds.split("valid") if e.frames], desc="validation frames", unit="episode",
+                          disable=None if progress and (group is None or group.main) else True, leave=False):
+                frame_table(pool, e, cache)
     t_features = time.time() - started
     # held-out splits (cameras, tasks, platform training never saw): reported beside test
     ood = [s for s in OOD_SPLITS if ds.splits.get(s) and all(e.label is not None for e in ds.split(s))]
@@ -240,12 +249,18 @@ def choose_stream_confirm(model, pool, temperature: float, episodes, cache, prec
     they have no frames, or when each frame would need a narrative: NR)."""
     from spom.video import choose_confirm, episode_sequences
 
-    if preset.representation.nr or not any(e.frames for e in episodes):
+    if not stream_frames(preset, episodes):
         return {}
     with_frames, seqs = episode_sequences(model, pool, temperature, episodes, cache, precision)
     chosen = choose_confirm(seqs, [e.label for e in with_frames], [e.extra.get("success_frame") for e in with_frames],
                             THRESHOLD)
     return {"stream_confirm": chosen["confirm"], "stream_validation": chosen}
+
+
+def stream_frames(preset: Preset, episodes) -> bool:
+    """Whether the stream's rule is chosen on these episodes' frames: they have frames, and no
+    frame needs a narrative (NR)."""
+    return not preset.representation.nr and any(e.frames for e in episodes)
 
 
 def paired_comparisons(test_probs: dict, labels, variants, seeds) -> dict:

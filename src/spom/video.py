@@ -160,16 +160,21 @@ def video_metrics(sequences: list, labels: list[bool], success_frames: list, thr
             "n_delays": len(delays), "accuracy_by_confirm": {k: accuracy(k) for k in CONFIRMS}}
 
 
-def frame_probs(model, pool, temperature: float, episode, cache=None, precision: str = "fp32") -> np.ndarray:
-    """P(success) of each of an episode's frames as the after image (before = its before image),
-    in one batch through the feature cache: the probabilities a stream gives, frame by frame."""
+def frame_table(pool, episode, cache=None):
+    """The features of each of an episode's frames as the after image (before = its before
+    image), in one batch through the feature cache."""
     from spom.representation.assemble import build_features
-    from spom.train import predict_logits, probs_from_logits
 
     n = len(episode.frames)
-    table = build_features(pool, [episode.instruction] * n, [episode.before] * n, list(episode.frames),
-                           cache=cache, progress=False)
-    return probs_from_logits(predict_logits(model, table, precision=precision), temperature)
+    return build_features(pool, [episode.instruction] * n, [episode.before] * n, list(episode.frames),
+                          cache=cache, progress=False)
+
+
+def frame_probs(model, pool, temperature: float, episode, cache=None, precision: str = "fp32") -> np.ndarray:
+    """P(success) of each of an episode's frames: the probabilities a stream gives, frame by frame."""
+    from spom.train import predict_logits, probs_from_logits
+
+    return probs_from_logits(predict_logits(model, frame_table(pool, episode, cache), precision=precision), temperature)
 
 
 def episode_sequences(model, pool, temperature: float, episodes, cache=None, precision: str = "fp32",
