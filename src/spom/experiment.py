@@ -194,10 +194,11 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
         epochs.close()
     if test_eps and "contrastive" in variants:
         summary["comparisons"] = paired_comparisons(test_probs, [e.label for e in test_eps], variants, seeds)
-    # features: every split's, computed or read back; models: training, evaluating and saving them
-    summary["timing_s"] = {"features": round(t_features, 1), "models": round(time.time() - started - t_features, 1)}
     atomic_write_json(out / "train_report.json", summary)
-    return summary
+    # features: every split's, computed or read back; models: training, evaluating and saving them.
+    # Returned, not in the report: a run resumed after a kill writes the uninterrupted run's bytes.
+    return {**summary, "timing_s": {"features": round(t_features, 1),
+                                    "models": round(time.time() - started - t_features, 1)}}
 
 
 def _logged(epochs: EpochLog, variant: str, seed: int):
