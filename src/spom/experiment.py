@@ -84,6 +84,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
     if parallel_seeds:  # said before any work
         check_parallel(preset.train, group)
     started = time.time()
+    show = progress and (group is None or group.main)  # one progress display under torchrun
     pool = BackbonePool(preset.representation, preset.train.unfreeze, device=device, precision=precision)
     if preset.train.unfreeze:
         pool.check_fine_tunable()
@@ -91,15 +92,14 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                          preset.train.epochs, len(seeds)))
     with main_first(group):
         tables, pool, cache = load_tables(ds, preset, cache_dir, ("train", "valid", "test") + OOD_SPLITS,
-                                          progress=progress and (group is None or group.main),
-                                          pool=pool, features_in=features_in)
+                                          progress=show, pool=pool, features_in=features_in)
         # the validation videos' frames too (choose_stream_confirm reads them for every model):
         # now, rather than beside the training of models running side by side
         if stream_frames(preset, ds.split("valid")) and not preset.train.unfreeze:  # fine-tuned: pixels, not cached
             from spom.video import frame_table
 
             for e in tqdm([e for e in ds.split("valid") if e.frames], desc="validation frames", unit="episode",
-                          disable=None if progress and (group is None or group.main) else True, leave=False):
+                          disable=None if show else True, leave=False):
                 frame_table(pool, e, cache)
     t_features = time.time() - started
     # held-out splits (cameras, tasks, platform training never saw): reported beside test
@@ -110,7 +110,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
         jobs = [(dataclasses.replace(preset.decoder, variant=v), seed, VARIANT_NAMES[v]) for v in variants for seed in seeds]
         return trained(jobs, preset.train, tables["train"], tables["valid"], train_tasks, parallel=parallel_seeds,
                        device=pool.device, pool=pool, precision=precision, group=group,
-                       progress=progress and (group is None or group.main), on_epoch=on_epoch)
+                       progress=show, on_epoch=on_epoch)
 
     if group is not None and not group.main:  # the same models, in the same order; process 0 writes
         for _ in models():
