@@ -209,6 +209,33 @@ def test_the_grounding_objective_pairs_true_successes_with_swapped_instructions(
         dataclasses.replace(preset.train, grounding_margin=-1.0)
 
 
+def test_cosine_schedule_takes_the_learning_rate_down_to_zero_over_the_run(tmp_path):
+    """train.schedule "cosine": each epoch ends at a lower learning rate, the last near 0;
+    "constant" keeps the configured one."""
+    import dataclasses
+
+    from conftest import tiny_preset
+    from spom.experiment import load_tables, resolve_representation
+    from spom.train import fit
+
+    ds = _grounded_dataset(tmp_path / "data")
+    preset = resolve_representation(tiny_preset(epochs=3), ds)
+    tables, _, _ = load_tables(ds, preset, tmp_path / "cache", progress=False)
+
+    def epoch_lrs(schedule):
+        records = []
+        fit(preset.decoder, dataclasses.replace(preset.train, schedule=schedule), tables["train"], tables["valid"],
+            [e.task for e in ds.split("train")], progress=False, on_epoch=records.append)
+        return [r["lr"] for r in records]
+
+    lr = preset.train.lr
+    assert epoch_lrs("constant") == [lr] * 3
+    cosine = epoch_lrs("cosine")
+    assert lr > cosine[0] > cosine[1] > cosine[2] and cosine[2] < 0.1 * lr
+    with pytest.raises(SpomError, match="train.schedule"):
+        dataclasses.replace(preset.train, schedule="linear")
+
+
 def test_compare_pairs_two_sets_of_checkpoints_seed_by_seed(trained_run, synthetic_dataset, tmp_path, capsys):
     """spom compare's accuracies are spom eval's, and its McNemar counts the episodes one side
     gets right and the other wrong."""

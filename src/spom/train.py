@@ -25,6 +25,7 @@ from spom.representation.assemble import FeatureTable
 from spom.representation.pool import BackbonePool
 
 OPTIMIZERS = ("adam", "adamw")
+SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -36,6 +37,9 @@ class TrainConfig:
     batch_size: int = 32
     optimizer: str = "adamw"  # "adam": coupled L2, as the public code's Adam(weight_decay=0.1); "adamw": decoupled
     lr: float = 3e-4
+    # "cosine": every learning rate falls from its value to 0 over the run's steps (half a
+    # cosine), so the last epochs settle instead of jumping between minima.
+    schedule: str = "constant"
     weight_decay: float = 0.01
     # Fraction of each batch's successes re-paired with another task's instruction (nearest in
     # language space, so antonyms first) and labelled failure, as SP-RT-1 built its negatives.
@@ -57,6 +61,8 @@ class TrainConfig:
             v = getattr(self, name)
             require(isinstance(v, int) and not isinstance(v, bool) and v >= low, f"train.{name}",
                     f"must be an integer of at least {low}", v)
+        require(self.schedule in SCHEDULES, "train.schedule", f"must be one of {', '.join(SCHEDULES)}",
+                self.schedule)
         require(self.optimizer in OPTIMIZERS, "train.optimizer", f"must be one of {', '.join(OPTIMIZERS)}",
                 self.optimizer)
         for name in ("lr", "backbone_lr"):
@@ -273,6 +279,13 @@ def _process_share(batch, group):
         (pairs[keep] - mine.start, len(pairs))
 
 
+def set_schedule(opt, base: list[float], cfg: TrainConfig, progress: float) -> None:
+    """Each parameter group's learning rate at `progress` (0 → 1) through the run's steps."""
+    f = 0.5 * (1 + math.cos(math.pi * progress)) if cfg.schedule == "cosine" else 1.0
+    for g, lr in zip(opt.param_groups, base):
+        g["lr"] = lr * f
+
+
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
         train_tasks: list[str | None], progress: bool = True, desc: str = "train",
         pool: BackbonePool | None = None, device="cpu", precision: str = "fp32",
@@ -289,6 +302,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     if group is not None:
         whole_batch_norm(model)
     opt = make_optimizer(model, cfg)
+    base_lr = [g["lr"] for g in opt.param_groups]
     scaler = grad_scaler(device, precision)
     y = train.labels
     n_pos = float(y.sum())
@@ -310,7 +324,8 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
         batches = epoch_batches(train, cfg, rng, candidates)
         if group is not None:  # this process's slice of each batch (every slice non-empty)
             batches = [_process_share(b, group) for b in batches if len(b[1]) >= group.world]
-        for ((idx, _), target, pairs), inputs in prefetched(batches, lambda b: train.batch(*b[0])):
+        for step, (((idx, _), target, pairs), inputs) in enumerate(prefetched(batches, lambda b: train.batch(*b[0]))):
+            set_schedule(opt, base_lr, cfg, (epoch + step / len(batches)) / cfg.epochs)
             pair_rows = pairs if group is None else pairs[0]
             rows = image_rows(len(idx), pair_rows)
             with autocast(device, precision):
