@@ -3,6 +3,7 @@
 import json
 
 from spom.cli import main
+from spom.data.layout import read_dataset
 from spom.data.metaworld import DEFAULT_HELDOUT_TASKS
 from spom.predict import Predictor
 
@@ -18,6 +19,9 @@ def test_demo_end_to_end(tmp_path, capsys):
         assert name in text
     assert "instruction-swap accuracy" in text and "P(success) =" in text and "representations used" in text
     report = json.loads((out / "report.json").read_text())
+    # each training rollout also seen from a camera drawn around the table, as a training episode
+    train = [e.extra for e in read_dataset(out / "data").split("train")]
+    assert len([x for x in train if x["camera"] == "orbit"]) == len(train) // 2
     assert REPORT_KEYS <= set(report) and report["n"] == sum(report["confusion"].values()) > 0
     assert set(report["seeds"]) == {"contrastive", "after_only", "instruction_only"}
     for c in report["comparisons"].values():  # paired over the same test episodes

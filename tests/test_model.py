@@ -74,7 +74,8 @@ def test_image_rows_ask_one_image_pair_several_instructions(variant):
 def test_explicit_difference_adds_a_change_signal_to_stage_one():
     import dataclasses
 
-    with_diff = dataclasses.replace(get_preset("offline").decoder, explicit_difference=True)
+    # λ(after) + Linear(Δ) first; the offline preset's difference_only after
+    with_diff = dataclasses.replace(get_preset("offline").decoder, explicit_difference=True, difference_only=False)
     torch.manual_seed(0)
     m = LambdaRepformer(with_diff, TokenLayout.from_shapes(IMAGE, TEXT)).eval()
     plain = LambdaRepformer(dataclasses.replace(with_diff, explicit_difference=False), TokenLayout.from_shapes(IMAGE, TEXT)).eval()
@@ -88,6 +89,21 @@ def test_explicit_difference_adds_a_change_signal_to_stage_one():
     before, after, texts, mask = inputs
     torch.nn.init.eye_(m.difference.weight)  # with before == after the difference term vanishes
     assert torch.allclose(m(after, after, texts, mask), plain(after, after, texts, mask), atol=1e-5)
+    # difference_only: stage 1's target is the change alone: a pair whose before and after both
+    # look different (features shifted alike) gives the target of the original pair
+    only = LambdaRepformer(dataclasses.replace(with_diff, difference_only=True), TokenLayout.from_shapes(IMAGE, TEXT))
+    only.load_state_dict(m.state_dict())
+    torch.nn.init.normal_(only.difference.weight, std=0.1)
+    only.eval()
+    targets = []
+    only.contrast.decoder.register_forward_pre_hook(lambda module, args: targets.append(args[0]))
+    m.contrast.decoder.register_forward_pre_hook(lambda module, args: targets.append(args[0]))
+    shifted = [{k: v + 0.5 for k, v in x.items()} for x in (before, after)]
+    for model in (only, m):
+        model(before, after, texts, mask)
+        model(*shifted, texts, mask)
+    assert torch.allclose(targets[0], targets[1], atol=1e-5)  # what changed: the same
+    assert not torch.allclose(targets[2], targets[3], atol=1e-3)  # λ(after) + change: the look shows
 
 
 def test_presets_and_config_round_trip():
@@ -101,14 +117,15 @@ def test_presets_and_config_round_trip():
         Preset.from_dict(d)
 
 
-@pytest.mark.parametrize("explicit_difference", [False, True])
-def test_forward_is_the_stock_transformers_to_the_bit_in_training(explicit_difference):
+@pytest.mark.parametrize("explicit_difference,difference_only", [(False, False), (True, False), (True, True)])
+def test_forward_is_the_stock_transformers_to_the_bit_in_training(explicit_difference, difference_only):
     """forward = decide(context(...)) must do what the two stock nn.Transformer stages do, in the
     same order: the same loss and the same gradients bit for bit (gradient sums depend on the
     order of operations), so a seed trains the same model as before the split."""
     import copy
 
-    cfg = dataclasses.replace(get_preset("offline").decoder, explicit_difference=explicit_difference)
+    cfg = dataclasses.replace(get_preset("offline").decoder, explicit_difference=explicit_difference,
+                              difference_only=difference_only)
     torch.manual_seed(0)
     m = LambdaRepformer(cfg, TokenLayout.from_shapes(IMAGE, TEXT)).train()
     ref = copy.deepcopy(m)
@@ -117,8 +134,8 @@ def test_forward_is_the_stock_transformers_to_the_bit_in_training(explicit_diffe
     def stock(model):
         lang, pad = model.text(texts), ~mask
         hb, ha = model.image(before), model.image(after)
-        if model.difference is not None:
-            ha = ha + model.difference(ha - hb)
+        if model.difference is not None:  # the change alone, or added to the after image
+            ha = model.difference(ha - hb) if difference_only else ha + model.difference(ha - hb)
         h = model.contrast(src=hb, tgt=ha)
         h = model.align(src=lang, tgt=h, src_key_padding_mask=pad, memory_key_padding_mask=pad)
         return model.head(model.pool(h))

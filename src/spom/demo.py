@@ -1,7 +1,7 @@
 """`spom demo`: the whole method on the embedded default, offline, in minutes on a CPU.
 
-Builds a small SP-MW dataset from Meta-World rollouts and a smaller SP-Panda one (another robot
-and simulator), mixes them with SP-Panda held out whole, extracts frozen features once, trains
+Builds a small SP-MW dataset from Meta-World rollouts (each training rollout seen from its camera
+and from one drawn around the table) and a smaller SP-Panda one (another robot and simulator), mixes them with SP-Panda held out whole, extracts frozen features once, trains
 the offline λ-Repformer and two sanity models on the same features (instruction + after image;
 instruction only), evaluates all on test and on every held-out split (unseen cameras, unseen
 tasks, the unseen platform), and leaves DIR/checkpoint and DIR/report.json.
@@ -25,6 +25,11 @@ from spom.presets import get_preset
 DEMO_EPISODES = 1200
 DEMO_SEEDS = (0, 1, 2)
 DEMO_HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes from cameras training never sees
+# Each training rollout is also seen from one camera drawn around the table (never near the
+# held-out ones): 26-30 points on unseen cameras (README). Two views a rollout, so 20 epochs,
+# 1.33× the steps of the preset's 30 on one view.
+DEMO_ORBIT_VIEWS = 1
+DEMO_EPOCHS = 20
 PANDA_SHARE = 8  # test-platform: one SP-Panda rollout per 8 SP-MW episodes (150 for the demo's 1,200)
 
 
@@ -41,15 +46,14 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     seeds = tuple(seeds or DEMO_SEEDS)
     t0 = time.time()
     episodes = episodes or DEMO_EPISODES
-    mw = build_metaworld(out / "sp-mw", episodes=episodes, seed=0,
-                         heldout_cameras=DEMO_HELDOUT_CAMERAS, heldout_tasks=DEFAULT_HELDOUT_TASKS)
+    mw = build_metaworld(out / "sp-mw", episodes=episodes, seed=0, heldout_cameras=DEMO_HELDOUT_CAMERAS,
+                         heldout_tasks=DEFAULT_HELDOUT_TASKS, orbit_views=DEMO_ORBIT_VIEWS)
     panda = build_panda(out / "sp-panda", episodes=max(10, episodes // PANDA_SHARE), seed=0)
     # trained on SP-MW alone: every SP-Panda rollout is a zero-shot test (split test-platform)
     ds = read_dataset(mix_datasets([mw, panda], out / "data", test_platform="panda-gym", link=True), strict=True)
     t_data = time.time() - t0
     preset = get_preset("offline")
-    if epochs:
-        preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs))
+    preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs or DEMO_EPOCHS))
     # On CPUs, the nine models train side by side, one thread each: these small models run no
     # faster on two threads than on one (benchmarks/bench_seeds.py), so two cores train two.
     parallel = resolve_device(device).type == "cpu" and torch.get_num_threads() > 1

@@ -11,7 +11,7 @@ def register(sub) -> None:
                     "(default: %(default)s)")
     de.add_argument("--episodes", type=int, default=None, help="SP-MW episodes to build (default: 1200)")
     de.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default: 0 1 2)")
-    de.add_argument("--epochs", type=int, default=None, help="training epochs (default: the offline preset's)")
+    de.add_argument("--epochs", type=int, default=None, help="training epochs (default: 20, each rollout being seen from two cameras)")
     runtime_args(de)
     de.set_defaults(func=run)
 

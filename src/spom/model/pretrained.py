@@ -96,7 +96,7 @@ class PretrainedModel(nn.Module):
             for section in ("decoder", "representation", *(("train",) if v1 else ())):
                 require(isinstance(preset.get(section), dict), f"preset.{section}", "must be an object",
                         preset.get(section))
-            decoder = cls.config_class(**preset["decoder"])
+            decoder = cls.config_class.from_saved(preset["decoder"])
             rep = RepresentationConfig(**preset["representation"])
             if v1:  # fine-tuning was a training option then
                 tuned = list(preset["train"].get("unfreeze", []))

@@ -1,7 +1,8 @@
 """Contrastive λ-Repformer's decoder, as configured in the public code (docs/paper.md).
 
     h_diff  = Transformer_1(src = λ(before), tgt = λ(after))   # cross-attention after → before
-              (offline preset: tgt = λ(after) + Linear(λ(after) − λ(before)), explicit_difference)
+              (offline preset: tgt = Linear(λ(after) − λ(before)), explicit_difference + difference_only;
+     without difference_only, tgt = λ(after) + Linear(λ(after) − λ(before)))
     h_align = Transformer_2(src = language,  tgt = h_diff)     # cross-attention diff → language
     p       = softmax(head(attention_pool(h_align)))
 
@@ -39,6 +40,8 @@ DESCRIBED = {  # what each variant is, in words (model cards)
     "single_stream": "the UNITER-style single-stream baseline (Chen et al., ECCV 2020)",
 }
 ATTENTIONS = ("cross", "self")
+# What a saved decoder config without the field meant (DecoderConfig.from_saved).
+SAVED_WITHOUT = {"difference_only": False}
 
 
 @dataclass
@@ -64,12 +67,22 @@ class DecoderConfig:
     # explicit per-token change signal (grid tokens are aligned, the camera is fixed). The public
     # code has none; on 840 training episodes the cross-attention alone does not find it reliably.
     explicit_difference: bool = True
+    # With explicit_difference: the target is Linear(λ(after) − λ(before)) alone, what changed
+    # without the after image's own look (the part a new camera or robot changes most). Without
+    # explicit_difference the target is λ(after), whatever this says.
+    difference_only: bool = True
     # "cross": each stage an encoder-decoder Transformer (the public code). "self": the paper's
     # attention ablation, self-attention over [src; tgt] at the same parameter budget.
     attention: str = "cross"
     # single_stream only: BERT-layout encoder weights to start from (a UNITER .pt, a BERT
     # model.safetensors or its folder). Empty: trained from scratch on the frozen features.
     init: str = ""
+
+    @classmethod
+    def from_saved(cls, values: dict) -> "DecoderConfig":
+        """A checkpoint's decoder: a field added since it was written takes the value that
+        reproduces the model it saved, not today's default."""
+        return cls(**{**SAVED_WITHOUT, **values})
 
     def __post_init__(self):
         require(self.variant in VARIANTS, "decoder.variant", f"must be one of {', '.join(VARIANTS)}", self.variant)
@@ -317,7 +330,7 @@ class LambdaRepformer(PretrainedModel):
         if self.cfg.variant == "contrastive":
             hb, ha = ctx["hb"], self.image(after)
             if self.difference is not None:
-                ha = ha + self.difference(ha - hb)
+                ha = self.difference(ha - hb) if self.cfg.difference_only else ha + self.difference(ha - hb)
             h = per_instruction(_attend(self.contrast, hb, ha, memory=ctx.get("memory_before")))
             h_pad = None
         elif self.cfg.variant == "after_only":

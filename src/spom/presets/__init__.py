@@ -50,7 +50,7 @@ class Preset:
             unknown = set(values) - {f.name for f in fields(cls)}
             if unknown:
                 raise SpomError(f"config field(s) {sorted(unknown)} unknown to {cls.__name__}")
-            parts[section] = cls(**values)
+            parts[section] = cls.from_saved(values) if hasattr(cls, "from_saved") else cls(**values)
         return Preset(d["name"], **parts)
 
     def to_toml(self) -> str:
