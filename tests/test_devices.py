@@ -51,9 +51,11 @@ def test_predictions_are_the_same_on_every_device(trained_run, synthetic_dataset
     assert np.abs(pred.predict_episodes(eps, progress=False) - ref).max() < 1e-4
     half = spom.load(trained_run, device=device, precision="bf16")
     assert half.device.endswith("bf16)")
-    # bf16 keeps ~3 digits; through the decoder that moves a logit by up to ~0.3, P by up to ~0.07
-    # near 0.5 (the grounding hinge trains wide margins, so steep probabilities there)
-    assert np.abs(half.predict_episodes(eps, progress=False) - ref).max() < 0.1
+    # bf16 keeps ~3 digits, in the backbones too: the offline stage 1 reads the before/after
+    # feature difference alone (difference_only), so a logit moves by up to ~1, P by up to ~0.2
+    # (0.18 on these episodes; 0.07 when stage 1 also saw λ(after)); the answers stay the same
+    p = half.predict_episodes(eps, progress=False)
+    assert np.abs(p - ref).max() < 0.25 and ((p >= 0.5) == (ref >= 0.5)).all()
 
 
 @pytest.mark.parametrize("device", DEVICES)
