@@ -1,8 +1,9 @@
 """`spom demo`: the whole method on the embedded default, offline, in minutes on a CPU.
 
 Builds a small SP-MW dataset from Meta-World rollouts (each training rollout seen from its camera
-and from one drawn around the table) and a smaller SP-Panda one (another robot and simulator), mixes them with SP-Panda held out whole, extracts frozen features once, trains
-the offline λ-Repformer and two sanity models on the same features (instruction + after image;
+and from one drawn around the table) and a smaller SP-Panda one (another robot and simulator),
+mixes them with SP-Panda held out whole, extracts frozen features once, trains the offline
+λ-Repformer and two sanity models on the same features (instruction + after image;
 instruction only), evaluates all on test and on every held-out split (unseen cameras, unseen
 tasks, the unseen platform), and leaves DIR/checkpoint and DIR/report.json.
 """
