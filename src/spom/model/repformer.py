@@ -330,7 +330,8 @@ class LambdaRepformer(PretrainedModel):
         if self.cfg.variant == "contrastive":
             hb, ha = ctx["hb"], self.image(after)
             if self.difference is not None:
-                ha = self.difference(ha - hb) if self.cfg.difference_only else ha + self.difference(ha - hb)
+                change = self.difference(ha - hb)
+                ha = change if self.cfg.difference_only else ha + change
             h = per_instruction(_attend(self.contrast, hb, ha, memory=ctx.get("memory_before")))
             h_pad = None
         elif self.cfg.variant == "after_only":
