@@ -26,7 +26,7 @@ from spom.features.cache import FeatureCache
 from spom.presets import get_preset
 from spom.representation.assemble import episode_features
 from spom.representation.pool import BackbonePool
-from spom.seeds import trained
+from spom.seeds import Job, trained
 from spom.threads import set_threads
 from spom.train import fit
 
@@ -49,7 +49,7 @@ def main():
         tasks = [e.task for e in ds.split("train")]
         train = episode_features(encoders, ds.split("train"), cache, False)
         valid = episode_features(encoders, ds.split("valid"), cache, False)
-        jobs = [(dataclasses.replace(preset.decoder, variant=v), seed, v) for v in VARIANTS for seed in (0, 1, 2)]
+        jobs = [Job(dataclasses.replace(preset.decoder, variant=v), seed, v, train, tasks) for v in VARIANTS for seed in (0, 1, 2)]
 
         def one_model(n):
             set_threads(n)
@@ -57,7 +57,7 @@ def main():
 
         def all_models(parallel):
             set_threads(threads)
-            for _ in trained(jobs, cfg, train, valid, tasks, parallel=parallel, device=torch.device("cpu"),
+            for _ in trained(jobs, cfg, valid, parallel=parallel, device=torch.device("cpu"),
                              progress=False):
                 pass
 

@@ -22,6 +22,10 @@ def test_demo_end_to_end(tmp_path, capsys):
     # each training rollout also seen from a camera drawn around the table, as a training episode
     train = [e.extra for e in read_dataset(out / "data").split("train")]
     assert len([x for x in train if x["camera"] == "orbit"]) == len(train) // 2
+    # which the λ-Repformer trains on; the sanity models on each rollout's own camera only
+    assert {name: s["train_episodes"] for name, s in report["seeds"].items()} == \
+        {"contrastive": len(train), "after_only": len(train) // 2, "instruction_only": len(train) // 2}
+    assert f"training episodes: λ-Repformer {len(train)}, instruction+after {len(train) // 2}" in text
     assert REPORT_KEYS <= set(report) and report["n"] == sum(report["confusion"].values()) > 0
     assert set(report["seeds"]) == {"contrastive", "after_only", "instruction_only"}
     for c in report["comparisons"].values():  # paired over the same test episodes
@@ -39,6 +43,7 @@ def test_demo_end_to_end(tmp_path, capsys):
     # and every rollout of a platform training never saw (SP-Panda: 1 per 8 build episodes, at least 10)
     other = report["seeds"]["contrastive"]["held_out"]["test-platform"]
     assert other["n"] == 10 and set(other["per_platform"]) == {"panda-gym"}
+    assert not any(e.frames for e in read_dataset(out / "data").split("test-platform"))  # built without videos
     assert "SP-Panda test-platform split (held out: platforms panda-gym), 10 episodes" in text
     # operating points chosen on validation, realised on test against their targets
     points = report["operating_points"]

@@ -107,6 +107,19 @@ def test_valid_and_test_splits_have_frames(built):
     assert any(ep.frames and not ep.label for ep in eps)  # failures carry frames too
 
 
+def test_frames_0_gives_the_same_episodes_without_videos(built, tmp_path):
+    bare = build_panda(tmp_path / "bare", workers=1, **{**ARGS, "frames": 0})
+    with_videos = {(e.split, e.id): e for e in read_dataset(built).all_episodes()}
+    eps = read_dataset(bare, strict=True).all_episodes()
+    assert sorted((e.split, e.id) for e in eps) == sorted(with_videos) and json.loads((bare / "card.json").read_text())["build"]["frames"] == 0
+    for e in eps:
+        assert e.frames == [] and "success_frame" not in e.extra
+        twin = with_videos[e.split, e.id]
+        assert (e.instruction, e.label) == (twin.instruction, twin.label)
+        assert Path(e.before).read_bytes() == Path(twin.before).read_bytes()
+        assert Path(e.after).read_bytes() == Path(twin.after).read_bytes()
+
+
 def test_card_written_with_build_options(built):
     card = json.loads((built / "card.json").read_text())
     assert card["name"] == "SP-Panda" and card["source"] == "panda-gym"

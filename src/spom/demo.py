@@ -31,6 +31,10 @@ DEMO_HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes 
 # 1.33× the steps of the preset's 30 on one view.
 DEMO_ORBIT_VIEWS = 1
 DEMO_EPOCHS = 20
+# The sanity models (what the after image alone and the instruction alone give) train on each
+# rollout's own view: an orbit copy adds nothing to the instruction alone, and the two views
+# would double a third of the demo's training time.
+SANITY = ("after_only", "instruction_only")
 PANDA_SHARE = 8  # test-platform: one SP-Panda rollout per 8 SP-MW episodes (150 for the demo's 1,200)
 
 
@@ -49,7 +53,8 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     episodes = episodes or DEMO_EPISODES
     mw = build_metaworld(out / "sp-mw", episodes=episodes, seed=0, heldout_cameras=DEMO_HELDOUT_CAMERAS,
                          heldout_tasks=DEFAULT_HELDOUT_TASKS, orbit_views=DEMO_ORBIT_VIEWS)
-    panda = build_panda(out / "sp-panda", episodes=max(10, episodes // PANDA_SHARE), seed=0)
+    # no videos: SP-Panda serves only as the zero-shot test (its videos would be 2/3 of its renders)
+    panda = build_panda(out / "sp-panda", episodes=max(10, episodes // PANDA_SHARE), seed=0, frames=0)
     # trained on SP-MW alone: every SP-Panda rollout is a zero-shot test (split test-platform)
     ds = read_dataset(mix_datasets([mw, panda], out / "data", test_platform="panda-gym", link=True), strict=True)
     t_data = time.time() - t0
@@ -60,8 +65,11 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     parallel = resolve_device(device).type == "cpu" and torch.get_num_threads() > 1
     summary = train_run(ds, out, preset, seeds=seeds,
                         variants=("contrastive", "after_only", "instruction_only"), cache_dir=out / "cache",
-                        device=device, precision=precision, parallel_seeds=parallel)
-    print(f"\nSP-MW test split, {len(ds.split('test'))} episodes, mean ± std over seeds {list(seeds)}:")
+                        device=device, precision=precision, parallel_seeds=parallel, own_views=SANITY)
+    counts = {e["name"]: e["train_episodes"] for e in summary["models"].values()}
+    print("\ntraining episodes: " + ", ".join(f"{name} {n}" for name, n in counts.items())
+          + " (the sanity models: each rollout from its own camera only)")
+    print(f"SP-MW test split, {len(ds.split('test'))} episodes, mean ± std over seeds {list(seeds)}:")
     for entry in summary["models"].values():
         print(f"  {entry['name']:<18} accuracy {format_mean_std(entry['test_accuracy'])}   "
               f"swap accuracy {_fmt(entry.get('test_swap_accuracy'))}")
@@ -100,7 +108,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     report = {**main["selected_test"], "model": main["name"], "representations": summary["representations"],
               "device": summary["device"],
               "swap_accuracy": swap_accuracy(main["selected_test"]),
-              "seeds": {name: {k: entry[k] for k in ("test_accuracy", "test_swap_accuracy", "test_instruction_sensitivity",
+              "seeds": {name: {k: entry[k] for k in ("train_episodes", "test_accuracy", "test_swap_accuracy", "test_instruction_sensitivity",
                                                      "valid_accuracy", "held_out")
                         if k in entry} for name, entry in summary["models"].items()},
               "comparisons": summary["comparisons"],

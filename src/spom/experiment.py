@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from spom.atomic import atomic_write_json, copy_dir, writing
@@ -24,7 +25,7 @@ from spom.presets import Preset
 from spom.representation.assemble import episode_features, estimated_bytes
 from spom.representation.pool import BackbonePool
 from spom.runlog import EpochLog, log
-from spom.seeds import check_parallel, trained
+from spom.seeds import Job, check_parallel, trained
 from spom.train import predict_logits, probs_from_logits
 
 THRESHOLD = 0.5
@@ -64,11 +65,13 @@ def cost_warning(names: list[str], n_train: int, n_valid: int, epochs: int, seed
 
 def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache_dir=None,
               progress: bool = True, device="cpu", precision: str = "fp32", log_to=(),
-              features_in: str = "auto", parallel_seeds: bool = False) -> dict:
+              features_in: str = "auto", parallel_seeds: bool = False, own_views=()) -> dict:
     """Train every (variant, seed) on `device` at `precision` (variants: the preset's own by
     default; the first is the run's model, at RUN/checkpoint, the others under RUN/<variant>/); log_to: extra epoch sinks
     ("tensorboard") besides RUN/metrics.jsonl; features_in: where the feature tables live
     (auto, memory, disk: load_tables); parallel_seeds: the models side by side (spom.seeds).
+    own_views: the variants that train on each training rollout's own view only, not on a
+    build's further views of it (episodes with `of_episode`: extra cameras, orbit views).
     Under torchrun, each model is trained by all the processes together (spom.distributed)."""
     out = Path(out)
     for required in ("train", "valid"):  # say so before any work
@@ -104,11 +107,17 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
     t_features = time.time() - started
     # held-out splits (cameras, tasks, platform training never saw): reported beside test
     ood = [s for s in OOD_SPLITS if ds.splits.get(s) and all(e.label is not None for e in ds.split(s))]
-    train_tasks = [e.task for e in ds.split("train")]
+    train_eps = ds.split("train")
+    training = {v: (tables["train"], [e.task for e in train_eps]) for v in variants}
+    own = [i for i, e in enumerate(train_eps) if "of_episode" not in e.extra]
+    if len(own) < len(train_eps) and set(own_views) & set(variants):
+        own_table = (tables["train"].rows(torch.tensor(own)), [train_eps[i].task for i in own])
+        training.update({v: own_table for v in own_views if v in variants})
 
     def models(on_epoch=None):  # (decoder, seed, model, history) of each variant's seeds, in order
-        jobs = [(dataclasses.replace(preset.decoder, variant=v), seed, VARIANT_NAMES[v]) for v in variants for seed in seeds]
-        return trained(jobs, preset.train, tables["train"], tables["valid"], train_tasks, parallel=parallel_seeds,
+        jobs = [Job(dataclasses.replace(preset.decoder, variant=v), seed, VARIANT_NAMES[v], *training[v])
+                for v in variants for seed in seeds]
+        return trained(jobs, preset.train, tables["valid"], parallel=parallel_seeds,
                        device=pool.device, pool=pool, precision=precision, group=group,
                        progress=show, on_epoch=on_epoch)
 
@@ -172,7 +181,8 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                 runs.append(run)
             best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
             copy_dir(best["checkpoint"], vdir / "checkpoint")
-            entry = {"name": VARIANT_NAMES[variant], "selected_seed": best["seed"],
+            entry = {"name": VARIANT_NAMES[variant], "train_episodes": len(training[variant][0]),
+                     "selected_seed": best["seed"],
                      "valid_accuracy": mean_std([r["valid_accuracy"] for r in runs]),
                      "runs": [{k: v for k, v in r.items() if k != "test"} for r in runs]}
             if test_eps:

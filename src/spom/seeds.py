@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from concurrent.futures import ProcessPoolExecutor
+from typing import NamedTuple
 
 import torch
 
@@ -48,9 +49,19 @@ def _fit_in_worker(threads: int, device: str, args: tuple, kwargs: dict):
     return model.cpu().state_dict(), hist, records
 
 
-def trained(jobs, cfg, train, valid, tasks, *, parallel: bool, device, pool=None,
+class Job(NamedTuple):
+    """One model of a run: its decoder and seed, a name for progress, its training table and
+    each training sample's task (swap candidates)."""
+    decoder: object
+    seed: int
+    desc: str
+    train: object
+    tasks: list
+
+
+def trained(jobs: list[Job], cfg, valid, *, parallel: bool, device, pool=None,
             precision="fp32", progress=True, on_epoch=None, group=None):
-    """(decoder, seed, model, history) for each job (decoder, seed, desc) of a run, in order.
+    """(decoder, seed, model, history) for each job, in order.
     on_epoch(variant, seed) gives the epoch callback of that model: called as each epoch ends
     when training here, after the model comes back from a worker otherwise. In parallel, every
     job is queued at once, so a worker that finishes one variant's seeds starts the next
@@ -58,7 +69,7 @@ def trained(jobs, cfg, train, valid, tasks, *, parallel: bool, device, pool=None
     if parallel:
         check_parallel(cfg, group)
     if not parallel or len(jobs) < 2:
-        for decoder, seed, desc in jobs:
+        for decoder, seed, desc, train, tasks in jobs:
             model, hist = fit(decoder, dataclasses.replace(cfg, seed=seed), train, valid, tasks, progress,
                               desc=f"{desc} seed {seed}", pool=pool, device=device, precision=precision,
                               on_epoch=on_epoch(decoder.variant, seed) if on_epoch else None, group=group)
@@ -75,8 +86,8 @@ def trained(jobs, cfg, train, valid, tasks, *, parallel: bool, device, pool=None
         futures = [workers.submit(_fit_in_worker, threads, str(devices[i % len(devices)]),
                                   (decoder, dataclasses.replace(cfg, seed=seed), train, valid, tasks, False),
                                   {"desc": f"{desc} seed {seed}", "precision": precision})
-                   for i, (decoder, seed, desc) in enumerate(jobs)]
-        for (decoder, seed, _), future in zip(jobs, futures):
+                   for i, (decoder, seed, desc, train, tasks) in enumerate(jobs)]
+        for (decoder, seed, _, train, _), future in zip(jobs, futures):
             state, hist, records = future.result()
             model = make_model(decoder, train)
             model.load_state_dict(state)

@@ -40,7 +40,7 @@ def register(sub) -> None:
     mw.add_argument("--seed", type=int, default=0, help="seed of every choice: same seed, same files" + D)
     mw.add_argument("--workers", type=int, default=2, help="parallel simulator processes" + D)
     mw.add_argument("--frames", type=int, default=16,
-                    help="video frames per validation and test episode (their `frames/`)" + D)
+                    help="video frames per validation and test episode (their `frames/`; 0: none)" + D)
     mw.set_defaults(func=metaworld)
 
     pa = data.add_parser("panda", help="SP-Panda: success prediction data from panda-gym (PyBullet) rollouts")
@@ -63,7 +63,7 @@ def register(sub) -> None:
     pa.add_argument("--seed", type=int, default=0, help="seed of every choice: same seed, same files" + D)
     pa.add_argument("--workers", type=int, default=2, help="parallel simulator processes" + D)
     pa.add_argument("--frames", type=int, default=16,
-                    help="video frames per validation and test episode (their `frames/`)" + D)
+                    help="video frames per validation and test episode (their `frames/`; 0: none)" + D)
     pa.set_defaults(func=panda)
 
     rt = data.add_parser("rt1", help="SP-RT-1 from RT-1 (fractal20220817_data), RLDS or LeRobot")

@@ -108,6 +108,13 @@ def check_int(name: str, value, low: int, high: int | None = None) -> int:
     return value
 
 
+def check_frames(value) -> int:
+    """--frames: 0 (no videos: before and after only) or a video of 2 to 1000 frames."""
+    if value == 0 and not isinstance(value, bool):
+        return 0
+    return check_int("frames", value, 2, 1000)
+
+
 def previous_build(out: Path) -> dict | None:
     """The build options card.json at `out` records, or None (no card, or not a card)."""
     try:

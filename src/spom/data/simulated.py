@@ -237,8 +237,8 @@ class EpisodeMaker:
         extra = {"task": plan.task, "source": self.source, "seed": seed, "failure_mode": mode,
                  "camera": plan.camera, "steps": run.steps, "instruction_task": said}
         # Only the frames kept are rendered: first and last, and K evenly spaced for validation
-        # (where a stream's alarm rule is chosen) and test (where it is measured).
-        video = plan.split in ("valid", "test")
+        # (where a stream's alarm rule is chosen) and test (where it is measured), if K > 0.
+        video = plan.split in ("valid", "test") and self.opts.frames > 0
         picks = np.linspace(0, run.steps, self.opts.frames if video else 2).round().astype(int)
         images = self.render(env, [run.states[i] for i in picks], plan.camera, plan.key, 0, extra)
         if video:

@@ -11,6 +11,7 @@ source's Linear maps to its bias alone: one fixed "no narrative" token the decod
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,12 @@ class FeatureTable:
 
     def __len__(self) -> int:
         return len(self.instr_idx)
+
+    def rows(self, idx: torch.Tensor) -> "FeatureTable":
+        """The table of samples idx (in memory; the instructions stay as they are)."""
+        return dataclasses.replace(self, before={k: t[idx] for k, t in self.before.items()},
+                                   after={k: t[idx] for k, t in self.after.items()}, instr_idx=self.instr_idx[idx],
+                                   labels=None if self.labels is None else self.labels[idx])
 
     def batch(self, idx: torch.Tensor, instr: torch.Tensor | None = None):
         """The model's inputs for samples idx, asked their own instructions or `instr` (as many,

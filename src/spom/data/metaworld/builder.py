@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from spom.data.build import (MAX_EPISODES, Plan, check_int, heldout_task_episodes, plan_episodes, previous_build,
+from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, heldout_task_episodes, plan_episodes, previous_build,
                              resumable_build, rng)
 from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
@@ -102,7 +102,8 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
     with the same result as an uninterrupted one; a larger `episodes` extends a finished build.
-    Validation and test episodes also get `frames` evenly spaced frames and `success_frame`.
+    Validation and test episodes also get `frames` evenly spaced frames and `success_frame`
+    (frames 0: none).
     Several cameras: each episode (before and after alike) is seen from one of them.
     randomize (none, light, full): per-episode camera pose, light and camera-effect draws
     (scene.py), recorded in each info.json entry as `scene`. heldout_cameras: every test
@@ -124,7 +125,7 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     tasks = check_tasks(tasks, DEFAULT_TASKS, INSTRUCTIONS, "Meta-World", name=_strip_v3)
     opts = _Options(seed=check_int("seed", seed, 0), tasks=tasks, cameras=cameras,
                     size=check_int("size", size, 16, 4096),
-                    frames=check_int("frames", frames, 2, 1000), randomize=randomize, heldout_cameras=heldout,
+                    frames=check_frames(frames), randomize=randomize, heldout_cameras=heldout,
                     heldout_tasks=unseen, extra_cameras=extra,
                     orbit_views=check_int("orbit-views", orbit_views, 0, 100))
     for t in set(opts.tasks) & set(unseen):

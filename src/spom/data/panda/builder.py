@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from spom.data.build import MAX_EPISODES, Plan, check_int, plan_episodes, previous_build, resumable_build, rng
+from spom.data.build import MAX_EPISODES, Plan, check_frames, check_int, plan_episodes, previous_build, resumable_build, rng
 from spom.data.panda.failures import DROP_TASKS, Actor, degraded_rollout, modes_for
 from spom.data.instructions import paraphrase
 from spom.data.panda.instructions import INSTRUCTIONS, swap_task
@@ -81,7 +81,8 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
     with the same result as an uninterrupted one; a larger `episodes` extends a finished build.
-    Validation and test episodes also get `frames` evenly spaced frames and `success_frame`.
+    Validation and test episodes also get `frames` evenly spaced frames and `success_frame`
+    (frames 0: none).
     Several cameras: each episode (before and after alike) is seen from one of them.
     heldout_cameras: every test episode is also written, from one of these cameras (never a
     training one), before and after only, to the split `test-camera` (name `<episode>-heldout`,
@@ -90,7 +91,7 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
     """
     cameras, heldout, extra = check_cameras(camera, heldout_cameras, CAMERAS, "SP-Panda", extra_cameras)
     opts = BuildOptions(seed=check_int("seed", seed, 0), tasks=check_tasks(tasks, DEFAULT_TASKS, TASKS, "panda-gym"), cameras=cameras,
-                    size=check_int("size", size, 16, 4096), frames=check_int("frames", frames, 2, 1000),
+                    size=check_int("size", size, 16, 4096), frames=check_frames(frames),
                     heldout_cameras=heldout, extra_cameras=extra)
     check_int("episodes", episodes, 0, MAX_EPISODES)
     check_int("workers", workers, 1)
