@@ -49,7 +49,8 @@ def main():
         tasks = [e.task for e in ds.split("train")]
         train = episode_features(encoders, ds.split("train"), cache, False)
         valid = episode_features(encoders, ds.split("valid"), cache, False)
-        jobs = [Job(dataclasses.replace(preset.decoder, variant=v), seed, v, train, tasks) for v in VARIANTS for seed in (0, 1, 2)]
+        jobs = [Job(dataclasses.replace(preset.decoder, variant=v), seed, v, train, tasks)
+                for v in VARIANTS for seed in (0, 1, 2)]
 
         def one_model(n):
             set_threads(n)

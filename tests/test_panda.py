@@ -111,7 +111,8 @@ def test_frames_0_gives_the_same_episodes_without_videos(built, tmp_path):
     bare = build_panda(tmp_path / "bare", workers=1, **{**ARGS, "frames": 0})
     with_videos = {(e.split, e.id): e for e in read_dataset(built).all_episodes()}
     eps = read_dataset(bare, strict=True).all_episodes()
-    assert sorted((e.split, e.id) for e in eps) == sorted(with_videos) and json.loads((bare / "card.json").read_text())["build"]["frames"] == 0
+    assert sorted((e.split, e.id) for e in eps) == sorted(with_videos)
+    assert json.loads((bare / "card.json").read_text())["build"]["frames"] == 0
     for e in eps:
         assert e.frames == [] and "success_frame" not in e.extra
         twin = with_videos[e.split, e.id]

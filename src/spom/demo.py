@@ -108,8 +108,8 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     report = {**main["selected_test"], "model": main["name"], "representations": summary["representations"],
               "device": summary["device"],
               "swap_accuracy": swap_accuracy(main["selected_test"]),
-              "seeds": {name: {k: entry[k] for k in ("train_episodes", "test_accuracy", "test_swap_accuracy", "test_instruction_sensitivity",
-                                                     "valid_accuracy", "held_out")
+              "seeds": {name: {k: entry[k] for k in ("train_episodes", "test_accuracy", "test_swap_accuracy",
+                                                     "test_instruction_sensitivity", "valid_accuracy", "held_out")
                         if k in entry} for name, entry in summary["models"].items()},
               "comparisons": summary["comparisons"],
               "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},

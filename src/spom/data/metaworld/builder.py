@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, heldout_task_episodes, plan_episodes, previous_build,
-                             resumable_build, rng)
+from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, heldout_task_episodes, plan_episodes,
+                             previous_build, resumable_build, rng)
 from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
 from spom.data.metaworld.scene import LEVELS, camera_effects, draw_orbit, draw_scene

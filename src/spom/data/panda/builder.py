@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from spom.data.build import MAX_EPISODES, Plan, check_frames, check_int, plan_episodes, previous_build, resumable_build, rng
+from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, plan_episodes, previous_build,
+                             resumable_build, rng)
 from spom.data.panda.failures import DROP_TASKS, Actor, degraded_rollout, modes_for
 from spom.data.instructions import paraphrase
 from spom.data.panda.instructions import INSTRUCTIONS, swap_task
