@@ -64,7 +64,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     # faster on two threads than on one (benchmarks/bench_seeds.py), so two cores train two.
     parallel = resolve_device(device).type == "cpu" and torch.get_num_threads() > 1
     summary = train_run(ds, out, preset, seeds=seeds,
-                        variants=("contrastive", "after_only", "instruction_only"), cache_dir=out / "cache",
+                        variants=("contrastive", *SANITY), cache_dir=out / "cache",
                         device=device, precision=precision, parallel_seeds=parallel, own_views=SANITY)
     counts = {e["name"]: e["train_episodes"] for e in summary["models"].values()}
     print("\ntraining episodes: " + ", ".join(f"{name} {n}" for name, n in counts.items())

@@ -108,11 +108,12 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
     # held-out splits (cameras, tasks, platform training never saw): reported beside test
     ood = [s for s in OOD_SPLITS if ds.splits.get(s) and all(e.label is not None for e in ds.split(s))]
     train_eps = ds.split("train")
-    training = {v: (tables["train"], [e.task for e in train_eps]) for v in variants}
-    own = [i for i, e in enumerate(train_eps) if "of_episode" not in e.extra]
-    if len(own) < len(train_eps) and set(own_views) & set(variants):
-        own_table = (tables["train"].rows(torch.tensor(own)), [train_eps[i].task for i in own])
-        training.update({v: own_table for v in own_views if v in variants})
+    training = dict.fromkeys(variants, (tables["train"], [e.task for e in train_eps]))
+    if set(own_views) & set(variants):  # only then: a pass over the training episodes, maybe a copy
+        own = [i for i, e in enumerate(train_eps) if "of_episode" not in e.extra]
+        if len(own) < len(train_eps):
+            own_table = (tables["train"].rows(torch.tensor(own)), [train_eps[i].task for i in own])
+            training.update({v: own_table for v in own_views if v in variants})
 
     def models(on_epoch=None):  # (decoder, seed, model, history) of each variant's seeds, in order
         jobs = [Job(dataclasses.replace(preset.decoder, variant=v), seed, VARIANT_NAMES[v], *training[v])
