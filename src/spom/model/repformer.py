@@ -58,7 +58,7 @@ class DecoderConfig:
     enc_layers: int = 1
     dec_layers: int = 1
     ff: int = 256
-    dropout: float = 0.1
+    dropout: float = 0.2
     head_hidden: int = 128
     # A learned embedding per source token (type + grid position). The public code has none;
     # without it the pooled grid is an unordered set of patches.
