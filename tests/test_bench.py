@@ -14,7 +14,7 @@ import pytest
 
 from conftest import preset_file, run, tiny_preset, write_synthetic
 from fake_api import FakeAPI
-from spom.bench.stats import paired_bootstrap_ci
+from spom.bench.stats import paired, paired_bootstrap_ci, seed_test
 
 API_ENV = ("OPENAI_API_KEY", "OPENAI_BASE_URL", "GEMINI_API_KEY", "GOOGLE_API_KEY", "GEMINI_BASE_URL")
 
@@ -172,6 +172,28 @@ def test_paired_bootstrap_ci():
     assert ci["difference"] == pytest.approx(a.mean() - b.mean())
     assert paired_bootstrap_ci(a, a)["ci95"] == [0.0, 0.0]
     assert paired_bootstrap_ci(a, b) == ci  # a fixed seed: the same interval every time
+
+
+def test_seed_test_asks_whether_recipes_differ_not_models():
+    """Two runs of one recipe whose seeds spread: McNemar on the pooled pairs calls them
+    different, Welch's test over the seeds does not; a gap many times the spread it does find."""
+    from scipy.stats import ttest_ind
+
+    rng = np.random.default_rng(0)
+
+    def run(levels):  # seeds × 400 episodes, each seed right on its own share of them
+        return np.stack([rng.random(400) < p for p in levels])
+
+    a, b = run([0.50, 0.62, 0.74]), run([0.52, 0.66, 0.78])  # one recipe: seed-to-seed spread
+    far, tight = run([0.90, 0.91, 0.92]), run([0.70, 0.71, 0.72])
+    assert paired(b, a)["mcnemar"]["p_value"] < 0.05  # the models differ...
+    same = seed_test(b, a)
+    assert same["welch_p_value"] > 0.5  # ...the recipe does not
+    assert same["difference"] == pytest.approx(b.mean() - a.mean())
+    assert same["welch_p_value"] == pytest.approx(ttest_ind(b.mean(1), a.mean(1), equal_var=False).pvalue)
+    assert seed_test(far, tight)["welch_p_value"] < 0.01
+    assert seed_test(far[:1], a[:1])["welch_p_value"] is None  # one seed a side: no test
+    assert paired(b, a)["seeds"] == same
 
 
 def test_the_slots_table_says_what_the_preset_lacks(bench, capsys, tmp_path):

@@ -259,6 +259,7 @@ def test_compare_pairs_two_sets_of_checkpoints_seed_by_seed(trained_run, synthet
         assert entry["a"]["accuracy"]["mean"] - entry["b"]["accuracy"]["mean"] == \
             pytest.approx((m["only_a_correct"] - m["only_b_correct"]) / entry["n"])
         assert f"{split}, {entry['n']} episodes" in out
+        assert entry["seeds"]["welch_p_value"] is None and "Welch p = –" in out  # one seed a side
     code, _, err = run(capsys, "compare", "--a", a, b, "--b", b, "--data", synthetic_dataset, "--report", tmp_path / "x.json")
     assert code == 2 and "paired seed by seed" in err and not (tmp_path / "x.json").exists()
     code, _, err = run(capsys, "compare", "--a", a, "--b", b, "--data", synthetic_dataset, "--splits", "test-task",

@@ -1,5 +1,11 @@
-"""Paired statistics of two rows on the same test episodes, seed k against seed k: McNemar
-pooled over seeds (spom.metrics.mcnemar) and a paired bootstrap CI of the accuracy difference."""
+"""Statistics of two rows on the same test episodes, seed k against seed k: McNemar pooled over
+seeds (spom.metrics.mcnemar) and a paired bootstrap CI of the accuracy difference, both of which
+hold the trained models fixed, and Welch's t-test on the per-seed accuracies, which does not.
+
+The first two say whether these models differ on these episodes. Whether two recipes differ is
+the third's question: a recipe's seeds spread, and on held-out splits the spread is large (two
+runs of one recipe, seeds 0-2 and 3-5, differed by 16 points on unseen tasks at McNemar p 7e-11;
+README "Seeds, not only episodes"), so a McNemar p alone overstates a recipe's gain."""
 
 from __future__ import annotations
 
@@ -30,9 +36,25 @@ def paired_bootstrap_ci(correct_a, correct_b, n_boot: int = N_BOOT, seed: int = 
     return {"difference": float(diff.mean()), "ci95": [float(lo), float(hi)], "n_boot": n_boot, "seed": seed}
 
 
+def seed_test(correct_a, correct_b) -> dict:
+    """Welch's two-sided t-test of the per-seed accuracies of a against b (seeds × episodes
+    booleans each): does the recipe differ, seed to seed? p_value None with fewer than two
+    seeds a side, or when neither side varies (the test is undefined)."""
+    acc_a = np.atleast_2d(np.asarray(correct_a, dtype=float)).mean(axis=1)
+    acc_b = np.atleast_2d(np.asarray(correct_b, dtype=float)).mean(axis=1)
+    p = None
+    if min(len(acc_a), len(acc_b)) >= 2 and (acc_a.std() > 0 or acc_b.std() > 0):
+        from scipy.stats import ttest_ind  # here, so that importing spom.bench stays cheap
+
+        p = float(ttest_ind(acc_a, acc_b, equal_var=False).pvalue)
+    return {"a": acc_a.tolist(), "b": acc_b.tolist(), "difference": float(acc_a.mean() - acc_b.mean()),
+            "welch_p_value": p}
+
+
 def paired(correct_a, correct_b) -> dict:
-    """Both tests of row a against row b: McNemar on the pooled (seed, episode) pairs and the
-    bootstrap CI of the accuracy difference a − b."""
+    """The three tests of row a against row b: McNemar on the pooled (seed, episode) pairs, the
+    bootstrap CI of the accuracy difference a − b, and Welch's test over the seeds."""
     a = np.atleast_2d(np.asarray(correct_a, dtype=bool))
     b = np.atleast_2d(np.asarray(correct_b, dtype=bool))
-    return {"mcnemar": mcnemar(a.reshape(-1), b.reshape(-1)), "bootstrap": paired_bootstrap_ci(a, b)}
+    return {"mcnemar": mcnemar(a.reshape(-1), b.reshape(-1)), "bootstrap": paired_bootstrap_ci(a, b),
+            "seeds": seed_test(a, b)}

@@ -1,7 +1,9 @@
 """`spom compare`: two sets of checkpoints (e.g. one recipe's seeds against another's), paired
 seed by seed, on one or more splits: accuracy and instruction-swap accuracy as mean ± std over
-the seeds, the exact McNemar test on the pooled (seed, episode) pairs and the bootstrap CI of
-the difference (spom.bench.stats). An ablation's with / without, on the held-out splits too."""
+the seeds, the exact McNemar test on the pooled (seed, episode) pairs, the bootstrap CI of the
+difference, and Welch's test over the seeds (spom.bench.stats: the first two hold the models
+fixed, the last asks whether the recipes differ). An ablation's with / without, on the held-out
+splits too."""
 
 from __future__ import annotations
 
@@ -64,11 +66,12 @@ def run(a) -> None:
                            **({"swap_accuracy": mean_std([float(r[swap].mean()) for r in rows])} if swap.any() else {})}
         entry.update(paired(np.stack(correct["a"][s]), np.stack(correct["b"][s])))
         report["splits"][s] = entry
-        m = entry["mcnemar"]
+        m, welch = entry["mcnemar"], entry["seeds"]["welch_p_value"]
         swaps = (f" (swaps {format_mean_std(entry['a']['swap_accuracy'])} vs {format_mean_std(entry['b']['swap_accuracy'])})"
                  if swap.any() else "")
         print(f"{s}, {entry['n']} episodes: a {format_mean_std(entry['a']['accuracy'])} vs b "
               f"{format_mean_std(entry['b']['accuracy'])}{swaps}; {m['only_a_correct']} right only for a, "
-              f"{m['only_b_correct']} only for b (exact McNemar p = {m['p_value']:.2g})")
+              f"{m['only_b_correct']} only for b (exact McNemar p = {m['p_value']:.2g}; over seeds, "
+              f"Welch p = {'–' if welch is None else format(welch, '.2g')})")
     atomic_write_json(path, report)
     print(f"wrote {path}")
