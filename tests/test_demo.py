@@ -31,6 +31,7 @@ def test_demo_end_to_end(tmp_path, capsys):
     for c in report["comparisons"].values():  # paired over the same test episodes
         assert c["n"] == report["n"] and 0 <= c["only_a_correct"] + c["only_b_correct"] <= c["n"]
         assert 0 < c["p_value"] <= 1 and f"{c['only_a_correct']} test episodes right only for λ-Repformer" in text
+        assert c["welch_p_value"] is None and "Welch p = –" in text  # one seed: no test over seeds
     assert report["representations"]["SR"] and report["representations"]["AR"] == []
     # the test episodes again, from cameras training never saw: reported beside test
     held = report["seeds"]["contrastive"]["held_out"]["test-camera"]

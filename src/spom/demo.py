@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 
 from spom.atomic import atomic_write_json
+from spom.bench.stats import format_p
 from spom.data.layout import read_dataset
 from spom.evaluate import swap_accuracy
 from spom.metrics import format_mean_std
@@ -89,7 +90,8 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
                                            f"flip rate {format_mean_std(sens['flip_rate'])} %" if sens else "n/a"))
     for c in summary["comparisons"].values():
         print(f"paired, over seeds: {c['only_a_correct']} test episodes right only for {c['a']}, "
-              f"{c['only_b_correct']} only for {c['b']} (exact McNemar p = {c['p_value']:.2g})")
+              f"{c['only_b_correct']} only for {c['b']} (exact McNemar p = {c['p_value']:.2g}; "
+              f"over seeds, Welch p = {format_p(c['welch_p_value'])})")
 
     print("operating points (chosen on validation; realised on test by the selected seed):")
     for name, r in main["selected_test"]["operating_points"].items():

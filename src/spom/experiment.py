@@ -19,6 +19,7 @@ from spom.errors import SpomError
 from spom.evaluate import episode_report, instruction_sensitivity, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
 from spom.features.store import choose_store
+from spom.bench.stats import seed_test
 from spom.metrics import mcnemar, mean_std
 from spom.operating import STANDARD, chosen_table, realised_table
 from spom.presets import Preset
@@ -277,12 +278,16 @@ def stream_frames(preset: Preset, episodes) -> bool:
 
 def paired_comparisons(test_probs: dict, labels, variants, seeds) -> dict:
     """The λ-Repformer against each other variant on the same test episodes, pooled over seeds
-    (seed s against seed s): McNemar's discordant counts and exact p-value. A mean ± std gap
-    between models can be chance; this says how likely."""
+    (seed s against seed s): McNemar's discordant counts and exact p-value (these models), and
+    Welch's test over the seeds (these recipes; spom.bench.stats). A mean ± std gap between
+    models can be chance; this says how likely."""
     labels = np.asarray(labels, dtype=bool)
 
-    def pooled(variant):  # right or wrong on each test episode, seed after seed
-        return np.concatenate([(test_probs[variant, s] >= THRESHOLD) == labels for s in seeds])
+    def correct(variant):  # seeds × test episodes: right or wrong
+        return np.stack([(test_probs[variant, s] >= THRESHOLD) == labels for s in seeds])
 
-    return {v: {"a": VARIANT_NAMES["contrastive"], "b": VARIANT_NAMES[v], **mcnemar(pooled("contrastive"), pooled(v))}
+    a = correct("contrastive")
+    return {v: {"a": VARIANT_NAMES["contrastive"], "b": VARIANT_NAMES[v],
+                **mcnemar(a.reshape(-1), correct(v).reshape(-1)),
+                "welch_p_value": seed_test(a, correct(v))["welch_p_value"]}
             for v in variants if v != "contrastive"}

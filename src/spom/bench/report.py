@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from spom.atomic import atomic_write_bytes, atomic_write_json
-from spom.bench.stats import paired
+from spom.bench.stats import format_p, paired
 from spom.bench.tables import Table
 from spom.errors import SpomError
 from spom.metrics import format_mean_std, mean_std
@@ -70,17 +70,17 @@ def _raw(ms) -> str:
     return "–" if ms is None else f"{ms['mean']:.3f} ± {ms['std']:.3f}"
 
 
-def _vs(r) -> tuple[str, str]:
+def _vs(r) -> tuple[str, str, str]:
     v = r.get("vs_best")
     if v is None or r["name"] == v["best"]:
-        return ("best row", "") if v is not None else ("", "")
+        return ("best row", "", "") if v is not None else ("", "", "")
     lo, hi = v["bootstrap"]["ci95"]
     return (f"{100 * v['bootstrap']['difference']:+.2f} [{100 * lo:+.2f}, {100 * hi:+.2f}]",
-            f"{v['mcnemar']['p_value']:.3g}")
+            f"{v['mcnemar']['p_value']:.3g}", format_p(v["seeds"]["welch_p_value"]))
 
 
 COLUMNS = ["row", "accuracy %", "AUROC", "ECE", "swap accuracy %", "sensitivity drop", "flip rate %",
-           "Δ acc vs best % [95% CI]", "McNemar p"]
+           "Δ acc vs best % [95% CI]", "McNemar p", "Welch p over seeds"]
 
 
 def _cells(r) -> list[str]:
@@ -93,7 +93,8 @@ def _cells(r) -> list[str]:
 def markdown(summary: dict) -> str:
     lines = [f"# {summary['title'] or summary['table']}", "",
              f"Seeds {summary['seeds']}; mean ± std over seeds; Δ: this row − the best row "
-             f"({summary['best']}), paired bootstrap over test episodes; McNemar pooled over seeds.", "",
+             f"({summary['best']}), paired bootstrap over test episodes; McNemar pooled over seeds (both: these models); "
+             f"Welch's t-test over the seeds' accuracies (these recipes).", "",
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(c.replace("|", "\\|") for c in _cells(r)) + " |" for r in summary["rows"]]
     ran = [r for r in summary["rows"] if r["status"] == "ok"]

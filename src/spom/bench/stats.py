@@ -51,6 +51,11 @@ def seed_test(correct_a, correct_b) -> dict:
             "welch_p_value": p}
 
 
+def format_p(p: float | None) -> str:
+    """A p-value as the reports print it; "–" where the test is undefined."""
+    return "–" if p is None else f"{p:.2g}"
+
+
 def paired(correct_a, correct_b) -> dict:
     """The three tests of row a against row b: McNemar on the pooled (seed, episode) pairs, the
     bootstrap CI of the accuracy difference a − b, and Welch's test over the seeds."""

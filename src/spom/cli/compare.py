@@ -30,7 +30,7 @@ def run(a) -> None:
     import numpy as np
 
     from spom.atomic import atomic_write_json
-    from spom.bench.stats import paired
+    from spom.bench.stats import format_p, paired
     from spom.features.cache import FeatureCache
     from spom.metrics import format_mean_std, mean_std
     from spom.predict import Predictor
@@ -72,6 +72,6 @@ def run(a) -> None:
         print(f"{s}, {entry['n']} episodes: a {format_mean_std(entry['a']['accuracy'])} vs b "
               f"{format_mean_std(entry['b']['accuracy'])}{swaps}; {m['only_a_correct']} right only for a, "
               f"{m['only_b_correct']} only for b (exact McNemar p = {m['p_value']:.2g}; over seeds, "
-              f"Welch p = {'–' if welch is None else format(welch, '.2g')})")
+              f"Welch p = {format_p(welch)})")
     atomic_write_json(path, report)
     print(f"wrote {path}")
