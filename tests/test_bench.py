@@ -14,7 +14,8 @@ import pytest
 
 from conftest import preset_file, run, tiny_preset, write_synthetic
 from fake_api import FakeAPI
-from spom.bench.stats import paired, paired_bootstrap_ci, seed_test
+from spom.bench.stats import paired, paired_bootstrap_ci
+from spom.metrics import seed_test
 
 API_ENV = ("OPENAI_API_KEY", "OPENAI_BASE_URL", "GEMINI_API_KEY", "GOOGLE_API_KEY", "GEMINI_BASE_URL")
 

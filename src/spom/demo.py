@@ -17,10 +17,9 @@ from pathlib import Path
 import torch
 
 from spom.atomic import atomic_write_json
-from spom.bench.stats import format_p
 from spom.data.layout import read_dataset
 from spom.evaluate import swap_accuracy
-from spom.metrics import format_mean_std
+from spom.metrics import format_mean_std, format_p
 from spom.operating import describe_realised
 from spom.presets import get_preset
 

@@ -19,8 +19,7 @@ from spom.errors import SpomError
 from spom.evaluate import episode_report, instruction_sensitivity, save_report, swap_accuracy
 from spom.features.cache import FeatureCache
 from spom.features.store import choose_store
-from spom.bench.stats import seed_test
-from spom.metrics import mcnemar, mean_std
+from spom.metrics import mcnemar, mean_std, seed_test
 from spom.operating import STANDARD, chosen_table, realised_table
 from spom.presets import Preset
 from spom.representation.assemble import episode_features, estimated_bytes

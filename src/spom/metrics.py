@@ -223,6 +223,26 @@ def mcnemar(correct_a, correct_b) -> dict:
     return {"n": len(a), "only_a_correct": only_a, "only_b_correct": only_b, "p_value": p}
 
 
+def seed_test(correct_a, correct_b) -> dict:
+    """Welch's two-sided t-test of the per-seed accuracies of a against b (seeds × episodes
+    booleans each): does the recipe differ, seed to seed? p_value None with fewer than two
+    seeds a side, or when neither side varies (the test is undefined)."""
+    acc_a = np.atleast_2d(np.asarray(correct_a, dtype=float)).mean(axis=1)
+    acc_b = np.atleast_2d(np.asarray(correct_b, dtype=float)).mean(axis=1)
+    p = None
+    if min(len(acc_a), len(acc_b)) >= 2 and (acc_a.std() > 0 or acc_b.std() > 0):
+        from scipy.stats import ttest_ind  # here, so that importing spom.metrics stays cheap
+
+        p = float(ttest_ind(acc_a, acc_b, equal_var=False).pvalue)
+    return {"a": acc_a.tolist(), "b": acc_b.tolist(), "difference": float(acc_a.mean() - acc_b.mean()),
+            "welch_p_value": p}
+
+
+def format_p(p: float | None) -> str:
+    """A p-value as the reports print it; "–" where the test is undefined."""
+    return "–" if p is None else f"{p:.2g}"
+
+
 def format_mean_std(ms: dict, pct: bool = True) -> str:
     """'80.80 ± 0.86': as percentages with 2 decimals, or raw with 4 decimals when pct=False."""
     if pct:

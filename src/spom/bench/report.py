@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from spom.atomic import atomic_write_bytes, atomic_write_json
-from spom.bench.stats import format_p, paired
+from spom.bench.stats import paired
 from spom.bench.tables import Table
 from spom.errors import SpomError
-from spom.metrics import format_mean_std, mean_std
+from spom.metrics import format_mean_std, format_p, mean_std
 from spom.model.repformer import FROM_SCRATCH
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from spom.errors import SpomError
-from spom.metrics import mcnemar
+from spom.metrics import mcnemar, seed_test
 
 N_BOOT = 2000
 BOOT_SEED = 0
@@ -34,26 +34,6 @@ def paired_bootstrap_ci(correct_a, correct_b, n_boot: int = N_BOOT, seed: int = 
     draws = diff[rng.integers(0, n, (n_boot, n))].mean(axis=1)
     lo, hi = np.percentile(draws, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
     return {"difference": float(diff.mean()), "ci95": [float(lo), float(hi)], "n_boot": n_boot, "seed": seed}
-
-
-def seed_test(correct_a, correct_b) -> dict:
-    """Welch's two-sided t-test of the per-seed accuracies of a against b (seeds × episodes
-    booleans each): does the recipe differ, seed to seed? p_value None with fewer than two
-    seeds a side, or when neither side varies (the test is undefined)."""
-    acc_a = np.atleast_2d(np.asarray(correct_a, dtype=float)).mean(axis=1)
-    acc_b = np.atleast_2d(np.asarray(correct_b, dtype=float)).mean(axis=1)
-    p = None
-    if min(len(acc_a), len(acc_b)) >= 2 and (acc_a.std() > 0 or acc_b.std() > 0):
-        from scipy.stats import ttest_ind  # here, so that importing spom.bench stays cheap
-
-        p = float(ttest_ind(acc_a, acc_b, equal_var=False).pvalue)
-    return {"a": acc_a.tolist(), "b": acc_b.tolist(), "difference": float(acc_a.mean() - acc_b.mean()),
-            "welch_p_value": p}
-
-
-def format_p(p: float | None) -> str:
-    """A p-value as the reports print it; "–" where the test is undefined."""
-    return "–" if p is None else f"{p:.2g}"
 
 
 def paired(correct_a, correct_b) -> dict:

@@ -30,9 +30,9 @@ def run(a) -> None:
     import numpy as np
 
     from spom.atomic import atomic_write_json
-    from spom.bench.stats import format_p, paired
+    from spom.bench.stats import paired
     from spom.features.cache import FeatureCache
-    from spom.metrics import format_mean_std, mean_std
+    from spom.metrics import format_mean_std, format_p, mean_std
     from spom.predict import Predictor
 
     if len(a.a) != len(a.b):
