@@ -278,15 +278,13 @@ def stream_frames(preset: Preset, episodes) -> bool:
 def paired_comparisons(test_probs: dict, labels, variants, seeds) -> dict:
     """The λ-Repformer against each other variant on the same test episodes, pooled over seeds
     (seed s against seed s): McNemar's discordant counts and exact p-value (these models), and
-    Welch's test over the seeds (these recipes; spom.bench.stats). A mean ± std gap between
-    models can be chance; this says how likely."""
+    Welch's test over the seeds (these recipes; spom.metrics.seed_test). A mean ± std gap
+    between models can be chance; this says how likely."""
     labels = np.asarray(labels, dtype=bool)
-
-    def correct(variant):  # seeds × test episodes: right or wrong
-        return np.stack([(test_probs[variant, s] >= THRESHOLD) == labels for s in seeds])
-
-    a = correct("contrastive")
+    correct = {v: np.stack([(test_probs[v, s] >= THRESHOLD) == labels for s in seeds])  # seeds × episodes
+               for v in variants}
+    a = correct["contrastive"]
     return {v: {"a": VARIANT_NAMES["contrastive"], "b": VARIANT_NAMES[v],
-                **mcnemar(a.reshape(-1), correct(v).reshape(-1)),
-                "welch_p_value": seed_test(a, correct(v))["welch_p_value"]}
+                **mcnemar(a.reshape(-1), correct[v].reshape(-1)),
+                "welch_p_value": seed_test(a, correct[v])["welch_p_value"]}
             for v in variants if v != "contrastive"}
