@@ -19,7 +19,7 @@ import torch
 from spom.atomic import atomic_write_json
 from spom.data.layout import read_dataset
 from spom.evaluate import swap_accuracy
-from spom.metrics import format_mean_std, format_p
+from spom.metrics import format_mean_std, format_paired
 from spom.operating import describe_realised
 from spom.presets import get_preset
 
@@ -71,26 +71,35 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
           + " (the sanity models: each rollout from its own camera only)")
     print(f"SP-MW test split, {len(ds.split('test'))} episodes, mean ± std over seeds {list(seeds)}:")
     for entry in summary["models"].values():
-        print(f"  {entry['name']:<18} accuracy {format_mean_std(entry['test_accuracy'])}   "
+        print(f"  {entry['name']:<22} accuracy {format_mean_std(entry['test_accuracy'])}   "
               f"swap accuracy {_fmt(entry.get('test_swap_accuracy'))}")
+    ensemble = summary["models"]["contrastive"].get("ensemble")  # with two seeds or more
+    if ensemble:
+        swaps = ensemble["test_swap_accuracy"]
+        print(f"  {'λ-Repformer ensemble':<22} accuracy {100 * ensemble['test_accuracy']:.2f}           "
+              f"swap accuracy {'n/a' if swaps is None else f'{100 * swaps:.2f}'}   "
+              f"(one model: the {len(ensemble['seeds'])} seeds' mean P(success), {ensemble['checkpoint']})")
     for split, held in summary["models"]["contrastive"].get("held_out", {}).items():
         name = "SP-Panda" if split == PLATFORM_SPLIT else "SP-MW"
         print(f"{name} {split} split (held out: {describe_held_out(ds, split)}), {held['n']} episodes:")
         for entry in summary["models"].values():
             h = entry["held_out"][split]
-            print(f"  {entry['name']:<18} accuracy {format_mean_std(h['accuracy'])}"
+            print(f"  {entry['name']:<22} accuracy {format_mean_std(h['accuracy'])}"
                   + (f"   AUROC {format_mean_std(h['auroc'], pct=False)}" if "auroc" in h else ""))
+        if ensemble:
+            h = ensemble["held_out"][split]
+            print(f"  {'λ-Repformer ensemble':<22} accuracy {100 * h['accuracy']:.2f}"
+                  + (f"           AUROC {h['auroc']:.4f}" if h.get("auroc") is not None else ""))
     main = summary["models"]["contrastive"]
     print(f"instruction-swap accuracy (λ-Repformer): {_fmt(main.get('test_swap_accuracy'))}")
     print("instruction sensitivity (each successful test episode asked again with another task's instruction):")
     for entry in summary["models"].values():
         sens = entry.get("test_instruction_sensitivity")
-        print(f"  {entry['name']:<18} " + (f"P(success) drops by {format_mean_std(sens['mean_drop'], pct=False)}, "
+        print(f"  {entry['name']:<22} " + (f"P(success) drops by {format_mean_std(sens['mean_drop'], pct=False)}, "
                                            f"flip rate {format_mean_std(sens['flip_rate'])} %" if sens else "n/a"))
     for c in summary["comparisons"].values():
         print(f"paired, over seeds: {c['only_a_correct']} test episodes right only for {c['a']}, "
-              f"{c['only_b_correct']} only for {c['b']} (exact McNemar p = {c['p_value']:.2g}; "
-              f"over seeds, Welch p = {format_p(c['welch_p_value'])})")
+              f"{c['only_b_correct']} only for {c['b']} ({format_paired(c['p_value'], c['welch_p_value'])})")
 
     print("operating points (chosen on validation; realised on test by the selected seed):")
     for name, r in main["selected_test"]["operating_points"].items():
@@ -110,7 +119,7 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
               "device": summary["device"],
               "swap_accuracy": swap_accuracy(main["selected_test"]),
               "seeds": {name: {k: entry[k] for k in ("train_episodes", "test_accuracy", "test_swap_accuracy",
-                                                     "test_instruction_sensitivity", "valid_accuracy", "held_out")
+                                                     "test_instruction_sensitivity", "valid_accuracy", "held_out", "ensemble")
                         if k in entry} for name, entry in summary["models"].items()},
               "comparisons": summary["comparisons"],
               "example": {"episode": ep.id, "instruction": ep.instruction, "p_success": p},

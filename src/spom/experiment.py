@@ -20,13 +20,14 @@ from spom.evaluate import episode_report, instruction_sensitivity, save_report, 
 from spom.features.cache import FeatureCache
 from spom.features.store import choose_store
 from spom.metrics import mcnemar, mean_std, seed_test
+from spom.model.ensemble import SeedEnsemble
 from spom.operating import STANDARD, chosen_table, realised_table
 from spom.presets import Preset
 from spom.representation.assemble import episode_features, estimated_bytes
 from spom.representation.pool import BackbonePool
 from spom.runlog import EpochLog, log
 from spom.seeds import Job, check_parallel, trained
-from spom.train import predict_logits, probs_from_logits
+from spom.train import fit_temperature, predict_logits, probs_from_logits
 
 THRESHOLD = 0.5
 VARIANT_NAMES = {"contrastive": "λ-Repformer", "after_only": "instruction+after",
@@ -145,41 +146,49 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
     with writing(out / "metrics.jsonl"):
         epochs = EpochLog(out, log_to)
     results = models(lambda variant, seed: _logged(epochs, variant, seed))  # a generator: nothing trains yet
+
+    def assess(model, temperature: float) -> tuple[dict, dict, np.ndarray | None]:
+        """What a trained model's checkpoint records: its metrics (test, held-out splits), its
+        calibration and decision fields, and its P(success) per test episode."""
+        valid = validation_scores(model, tables["valid"], temperature, precision)
+        meta = {"temperature": temperature, "validation": valid, "operating_points": operating_points(valid),
+                **choose_stream_confirm(model, pool, temperature, ds.split("valid"), cache, precision, preset)}
+        measured, probs = {}, None
+        if test_eps:
+            probs = probs_from_logits(predict_logits(model, tables["test"], precision=precision), temperature)
+            points = realised_table(STANDARD, valid["label"], valid["p_success"], [e.label for e in test_eps], probs)
+            sensitivity = instruction_sensitivity(model, tables["test"], [e.task for e in test_eps], temperature,
+                                                  THRESHOLD, precision)
+            measured["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points,
+                                                                         "instruction_sensitivity": sensitivity})
+        for split in ood:
+            measured.setdefault("held_out", {})[split] = held_out_scores(model, tables[split], ds.split(split),
+                                                                         temperature, precision)
+        return measured, meta, probs
+
     try:
         test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
         for variant in variants:
             decoder = dataclasses.replace(preset.decoder, variant=variant)
             vpreset = dataclasses.replace(preset, decoder=decoder)
             vdir = out if variant == variants[0] else out / variant
-            runs = []
+            runs, trained_models = [], []
             for _, seed, model, hist in (next(results) for _ in seeds):
                 tcfg = dataclasses.replace(preset.train, seed=seed)
                 run = {"seed": seed, "valid_accuracy": hist["best"]["valid_accuracy"],
                        "best_epoch": hist["best"]["epoch"], "temperature": hist["temperature"],
                        "decoder_weights": hist["decoder_weights"]}
-                valid = validation_scores(model, tables["valid"], hist["temperature"], precision)
-                stream = choose_stream_confirm(model, pool, hist["temperature"], ds.split("valid"), cache,
-                                               precision, preset)
-                if test_eps:
-                    probs = probs_from_logits(predict_logits(model, tables["test"], precision=precision),
-                                              hist["temperature"])
-                    points = realised_table(STANDARD, valid["label"], valid["p_success"],
-                                            [e.label for e in test_eps], probs)
-                    sensitivity = instruction_sensitivity(model, tables["test"], [e.task for e in test_eps],
-                                                          hist["temperature"], THRESHOLD, precision)
-                    run["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points,
-                                                                               "instruction_sensitivity": sensitivity})
+                measured, meta, probs = assess(model, hist["temperature"])
+                run.update(measured)
+                if probs is not None:
                     test_probs[variant, seed] = probs
-                for split in ood:
-                    run.setdefault("held_out", {})[split] = held_out_scores(model, tables[split], ds.split(split),
-                                                                            hist["temperature"], precision)
                 ckpt = model.save_pretrained(vdir / f"seed{seed}" / "checkpoint",
                                              dataclasses.replace(vpreset, train=tcfg).to_dict(),
-                                             {**meta_base, "temperature": hist["temperature"],
-                                              "validation": valid, "operating_points": operating_points(valid),
-                                              **stream, "history": hist["history"], "metrics": dict(run)})
+                                             {**meta_base, **meta, "history": hist["history"], "metrics": dict(run)})
                 run["checkpoint"] = str(ckpt)
                 runs.append(run)
+                if not preset.train.unfreeze:  # kept for the seed ensemble
+                    trained_models.append(model)
             best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
             copy_dir(best["checkpoint"], vdir / "checkpoint")
             entry = {"name": VARIANT_NAMES[variant], "train_episodes": len(training[variant][0]),
@@ -199,6 +208,9 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                 save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
             if ood:
                 entry["held_out"] = {s: held_out_summary([r["held_out"][s] for r in runs]) for s in ood}
+            if len(runs) > 1 and not preset.train.unfreeze:  # fine-tuned members: each its own backbone copy
+                entry["ensemble"] = seed_ensemble(trained_models, runs, vdir / "ensemble", vpreset.to_dict(),
+                                                  meta_base, tables["valid"], assess, precision)
             summary["models"][variant] = entry
     finally:
         results.close()  # stops the workers of an interrupted run
@@ -210,6 +222,28 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
     # Returned, not in the report: a run resumed after a kill writes the uninterrupted run's bytes.
     return {**summary, "timing_s": {"features": round(t_features, 1),
                                     "models": round(time.time() - started - t_features, 1)}}
+
+
+def seed_ensemble(models, runs: list[dict], folder: Path, preset: dict, meta_base: dict, valid, assess,
+                  precision: str) -> dict:
+    """The seeds' models as one SeedEnsemble, its temperature fitted on validation, measured like
+    each seed (assess) and saved at `folder`; returns its summary entry."""
+    ens = SeedEnsemble.of(models, [r["temperature"] for r in runs])
+    temperature = fit_temperature(predict_logits(ens, valid, precision=precision), valid.labels)
+    measured, meta, _ = assess(ens, temperature)
+    seeds = [r["seed"] for r in runs]
+    correct = (np.array(meta["validation"]["p_success"]) >= THRESHOLD) == np.array(meta["validation"]["label"])
+    entry = {"seeds": seeds, "valid_accuracy": float(correct.mean()), "temperature": temperature, **measured}
+    ckpt = ens.save_pretrained(folder, preset, {**meta_base, **meta, "ensemble": {"members": len(models), "seeds": seeds},
+                                                "metrics": dict(entry)})
+    summary = {"seeds": seeds, "valid_accuracy": entry["valid_accuracy"], "checkpoint": str(ckpt)}
+    if "test" in measured:
+        summary["test_accuracy"] = measured["test"]["accuracy"]
+        summary["test_swap_accuracy"] = swap_accuracy(measured["test"])
+    if "held_out" in measured:
+        summary["held_out"] = {s: {k: v for k, v in h.items() if k in ("n", "accuracy", "auroc", "ece")}
+                               for s, h in measured["held_out"].items()}
+    return summary
 
 
 def _logged(epochs: EpochLog, variant: str, seed: int):

@@ -243,6 +243,12 @@ def format_p(p: float | None) -> str:
     return "–" if p is None else f"{p:.2g}"
 
 
+def format_paired(mcnemar_p: float, welch_p: float | None) -> str:
+    """The two tests of a paired comparison as `spom compare` and the demo print them: McNemar
+    pooled over (seed, episode) pairs (these models), Welch over the seeds (these recipes)."""
+    return f"exact McNemar p = {format_p(mcnemar_p)}; over seeds, Welch p = {format_p(welch_p)}"
+
+
 def format_mean_std(ms: dict, pct: bool = True) -> str:
     """'80.80 ± 0.86': as percentages with 2 decimals, or raw with 4 decimals when pct=False."""
     if pct:

@@ -10,6 +10,7 @@ from spom.device import describe
 from spom.errors import SpomError
 from spom.features.cache import FeatureCache
 from spom.features.store import choose_store
+from spom.model.ensemble import SeedEnsemble, load_model
 from spom.model.repformer import LambdaRepformer
 from spom.operating import DEFAULT, OperatingPoint, choose
 from spom.presets import Preset
@@ -19,7 +20,7 @@ from spom.train import predict_logits, probs_from_logits
 
 
 class Predictor:
-    def __init__(self, model: LambdaRepformer, precision: str = "fp32", operating_point: str = DEFAULT):
+    def __init__(self, model: LambdaRepformer | SeedEnsemble, precision: str = "fp32", operating_point: str = DEFAULT):
         self.model = model
         self.precision = precision
         self.config = model.config
@@ -38,7 +39,7 @@ class Predictor:
         bf16 or fp16 (autocast of backbones and decoder); operating_point: how P(success) becomes
         a decision (spom.operating: default, accuracy, precision:X, recall:X, conformal:A,
         threshold:T), chosen on the checkpoint's validation scores."""
-        model = LambdaRepformer.from_pretrained(path, device)
+        model = load_model(path, device)  # one λ-Repformer, or a seed ensemble of them
         try:
             pred = cls(model, precision, operating_point)
         except (KeyError, TypeError) as e:

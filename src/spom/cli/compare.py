@@ -32,7 +32,7 @@ def run(a) -> None:
     from spom.atomic import atomic_write_json
     from spom.bench.stats import paired
     from spom.features.cache import FeatureCache
-    from spom.metrics import format_mean_std, format_p, mean_std
+    from spom.metrics import format_mean_std, format_paired, mean_std
     from spom.predict import Predictor
 
     if len(a.a) != len(a.b):
@@ -71,7 +71,6 @@ def run(a) -> None:
                  if swap.any() else "")
         print(f"{s}, {entry['n']} episodes: a {format_mean_std(entry['a']['accuracy'])} vs b "
               f"{format_mean_std(entry['b']['accuracy'])}{swaps}; {m['only_a_correct']} right only for a, "
-              f"{m['only_b_correct']} only for b (exact McNemar p = {m['p_value']:.2g}; over seeds, "
-              f"Welch p = {format_p(welch)})")
+              f"{m['only_b_correct']} only for b ({format_paired(m['p_value'], welch)})")
     atomic_write_json(path, report)
     print(f"wrote {path}")

@@ -32,8 +32,8 @@ from spom.representation.layout import TokenLayout
 from spom.version import __version__
 
 FORMAT = "spom-checkpoint"
-FORMAT_VERSION = 2  # 2: the token layout is stored; 1: only the shapes
-READABLE = (1, 2)
+FORMAT_VERSION = 2  # 2: the token layout is stored; 1: only the shapes; 3: a seed ensemble (model/ensemble.py)
+READABLE = (1, 2, 3)
 DEFAULT_DESCRIPTION = "Contrastive λ-Repformer (Goko, Kambara et al., CoRL 2024)"  # checkpoints that say none
 _REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 
@@ -43,6 +43,7 @@ class PretrainedModel(nn.Module):
     `config` holds what the checkpoint recorded (preset, calibration, metrics, ...)."""
 
     config_class: type  # the decoder config dataclass, set by the subclass
+    format_version = FORMAT_VERSION  # what save_pretrained writes
     description = DEFAULT_DESCRIPTION  # what the model is, in words (the model card)
     config: dict = {}
     checkpoint: str | None = None  # the folder it was loaded from: it named the backbones, not the user
@@ -52,7 +53,7 @@ class PretrainedModel(nn.Module):
         Preset's dict; meta: backbones, dataset, temperature, threshold, metrics, history."""
         folder = Path(folder)
         rep = RepresentationConfig(**preset["representation"])
-        config = {"format": FORMAT, "format_version": FORMAT_VERSION, "spom_version": __version__,
+        config = {"format": FORMAT, "format_version": self.format_version, "spom_version": __version__,
                   "model": self.description, "preset": preset, "layout": self.layout.to_dict(),
                   "representations": rep.used(self.layout.fine_tuned), **meta}
         text = json_text(config, folder / "config.json")
@@ -116,14 +117,16 @@ class PretrainedModel(nn.Module):
             backbones = {n: create_backbone(n) for n in layout.fine_tuned}
         try:
             with torch.device("meta"):  # shapes only: nothing is allocated
-                planned = cls(decoder, layout, backbones)
+                planned = cls.build(decoder, layout, backbones, config)
+        except SpomError as e:
+            raise SpomError(f"{where}: {e}") from None
         except Exception as e:  # torch refuses sizes beyond int64 in several types
             raise SpomError(f"{where}: describes a model torch cannot build ({type(e).__name__}: "
                             f"{_first_line(e)})") from None
         want = {k: tuple(v.shape) for k, v in planned.state_dict().items()}
         if want != shapes:
             raise SpomError(f"{weights}: weights do not match the checkpoint config ({_difference(want, shapes)})")
-        model = cls(decoder, layout, backbones)
+        model = cls.build(decoder, layout, backbones, config)
         try:
             state = load_file(str(weights))
             if v1 and layout.fine_tuned:  # was FineTuned(decoder, nets)
@@ -134,6 +137,13 @@ class PretrainedModel(nn.Module):
         model.config = config
         model.checkpoint = str(folder)
         return model.to(device).eval()
+
+    @classmethod
+    def build(cls, decoder, layout: TokenLayout, backbones: dict, config: dict) -> "PretrainedModel":
+        """The model a checkpoint's config describes, with fresh weights."""
+        if "ensemble" in config:
+            raise SpomError("holds a seed ensemble: load it with spom.load (spom.model.ensemble.load_model)")
+        return cls(decoder, layout, backbones)
 
     def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
         """Upload this model (saved as a checkpoint folder, with its card) to the Hub."""
