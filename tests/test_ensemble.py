@@ -52,11 +52,14 @@ def test_the_run_reports_the_ensemble_it_saved(trained_run):
     assert set(config["operating_points"]) >= {"default", "accuracy"}
 
 
-def test_one_seed_makes_no_ensemble(synthetic_dataset, tmp_path, capsys):
+@pytest.mark.parametrize("seeds", [["0"], ["0", "1"]])
+def test_spom_train_says_where_the_ensemble_is_and_one_seed_makes_none(synthetic_dataset, tmp_path, capsys, seeds):
     code, out, err = run(capsys, "train", "--data", synthetic_dataset, "--out", tmp_path / "r",
-                         "--cache", tmp_path / "c", "--epochs", 1, "--seeds", 0)
+                         "--cache", tmp_path / "c", "--epochs", 1, "--seeds", *seeds)
     assert code == 0, err
-    assert not (tmp_path / "r" / "ensemble").exists() and "ensemble:" not in out
+    made = len(seeds) > 1
+    assert (tmp_path / "r" / "ensemble").is_dir() == made
+    assert (f"ensemble: {tmp_path / 'r' / 'ensemble'} (seeds [0, 1]), validation accuracy " in out) == made
 
 
 def _tampered(trained_run, tmp_path, change) -> str:

@@ -100,5 +100,5 @@ def run(a) -> None:
     print(f"checkpoint: {Path(a.out) / 'checkpoint'} (seed {m['selected_seed']}, best validation)")
     if "ensemble" in m:  # two seeds or more: their mean P(success), one model
         e = m["ensemble"]
-        print(f"ensemble: {e['checkpoint']} (seeds {e['seeds']}), valid accuracy {100 * e['valid_accuracy']:.2f}"
+        print(f"ensemble: {e['checkpoint']} (seeds {e['seeds']}), validation accuracy {100 * e['valid_accuracy']:.2f}"
               + (f", test accuracy {100 * e['test_accuracy']:.2f}" if "test_accuracy" in e else ""))
