@@ -3,12 +3,14 @@
 End to end (images in, P(success) out, no feature cache, as robot code calls it):
     a checkpoint from train_run (offline preset, 1 epoch, small synthetic dataset, 224×224 JPEGs)
     cold     spom.load + the first predict, in fresh processes (backbone first use included)
-    warm     repeated Predictor.predict at batch 1: p50 / p95
+    warm     repeated Predictor.predict at batch 1: p50 / p95; the same for the run's seed
+             ensemble (RUN/ensemble: 3 seeds, one decoder pass each, the features shared)
     batch    Predictor.predict_many on 32 distinct samples: samples/s
 Decoder alone (LambdaRepformer on random inputs of the real shapes, eval, inference_mode):
     offline preset (7×7 grid + pooled per image) and the paper-size decoder (d 512, 4+4 layers
     per stage, grid_pool=1: 196 grid + 1 pooled tokens per image), language 16 + 1 tokens;
-    latency at batch 1 and batch 32, parameter counts.
+    latency at batch 1 and batch 32, parameter counts; and a 3-seed ensemble of the offline
+    decoder (SeedEnsemble: three decoder passes, their probabilities averaged) at batch 1.
 
     python benchmarks/bench_predict.py [--quick]
 """
@@ -50,7 +52,7 @@ def end_to_end(tmp: Path, quick: bool) -> tuple[list, dict]:
     ds = read_dataset(synthetic_dataset(tmp / "data", counts))
     p = get_preset("offline")
     preset = dataclasses.replace(p, train=dataclasses.replace(p.train, epochs=1))
-    train_run(ds, tmp / "run", preset, cache_dir=tmp / "cache", progress=False)
+    train_run(ds, tmp / "run", preset, seeds=(0, 1, 2), cache_dir=tmp / "cache", progress=False)
     eps = ds.all_episodes()
 
     colds = []
@@ -60,10 +62,13 @@ def end_to_end(tmp: Path, quick: bool) -> tuple[list, dict]:
         process_s, out = timed(subprocess.run, cmd, check=True, capture_output=True, text=True)
         colds.append({**json.loads(out.stdout.strip().splitlines()[-1]), "process_s": process_s})
 
-    pred = spom.load(tmp / "run")
-    pred.predict(eps[0].instruction, eps[0].before, eps[0].after)  # warm-up
-    warm = [timed(pred.predict, e.instruction, e.before, e.after)[0]
-            for e in (eps * 4)[:5 if quick else 40]]
+    pred, ens = spom.load(tmp / "run"), spom.load(tmp / "run" / "ensemble")
+    warm, warm_ens = [], []
+    for m in (pred, ens):
+        m.predict(eps[0].instruction, eps[0].before, eps[0].after)  # warm-up
+    for e in (eps * 4)[:5 if quick else 40]:  # interleaved: the same machine load for both
+        warm.append(timed(pred.predict, e.instruction, e.before, e.after)[0])
+        warm_ens.append(timed(ens.predict, e.instruction, e.before, e.after)[0])
     batch = eps[:many_n]
     args = ([e.instruction for e in batch], [e.before for e in batch], [e.after for e in batch])
     pred.predict_many(*args)  # warm-up at this batch size
@@ -76,10 +81,12 @@ def end_to_end(tmp: Path, quick: bool) -> tuple[list, dict]:
             ("cold: second predict (ms)", pick("second_s") * 1e3),
             ("warm predict, batch 1: p50 (ms)", percentile(warm, 50) * 1e3),
             ("warm predict, batch 1: p95 (ms)", percentile(warm, 95) * 1e3),
+            ("warm predict, 3-seed ensemble, batch 1: p50 (ms)", percentile(warm_ens, 50) * 1e3),
+            ("ensemble / single model, batch 1 p50", percentile(warm_ens, 50) / percentile(warm, 50)),
             (f"predict_many, {many_n} samples (samples/s)", many_n / median(many)),
             (f"predict_many, {many_n} samples (ms/sample)", median(many) / many_n * 1e3)]
     data = {"cold_runs": colds, "warm_batch1_s": warm, "predict_many_n": many_n, "predict_many_s": many,
-            "warm_p50_ms": percentile(warm, 50) * 1e3, "warm_p95_ms": percentile(warm, 95) * 1e3,
+            "warm_ensemble_batch1_s": warm_ens, "warm_p50_ms": percentile(warm, 50) * 1e3, "warm_p95_ms": percentile(warm, 95) * 1e3,
             "predict_many_samples_per_s": many_n / median(many)}
     return rows, data
 
@@ -121,6 +128,21 @@ def decoder_alone(quick: bool) -> tuple[list, dict]:
                 lat[b] = [timed(model, *x)[0] for _ in range(reps)]
         tokens = sum(t for t, _ in image_shapes.values())
         name = preset.name
+        if name == "offline":
+            from spom.model.ensemble import SeedEnsemble
+
+            members = [LambdaRepformer(preset.decoder, layout).eval() for _ in range(3)]
+            ens = SeedEnsemble.of(members, [1.0, 1.0, 1.0])
+            x = inputs(1)
+            with torch.inference_mode():
+                ens(*x)  # warm-up
+                single, three = [], []
+                for _ in range(5 if quick else 30):  # interleaved: the same machine load for both
+                    single.append(timed(model, *x)[0])
+                    three.append(timed(ens, *x)[0])
+            rows += [("decoder offline, 3-seed ensemble: batch 1 p50 (ms)", median(three) * 1e3),
+                     ("decoder offline, ensemble / single, batch 1 p50", median(three) / median(single))]
+            data["offline_ensemble_of_3"] = {"batch_1_s": three, "single_batch_1_s": single}
         rows += [(f"decoder {name}: parameters", f"{params:,}"),
                  (f"decoder {name}: tokens image / language", f"{tokens} / {n_lang}"),
                  (f"decoder {name}: batch 1 p50 (ms)", median(lat[1]) * 1e3),

@@ -71,6 +71,8 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
     default; the first is the run's model, at RUN/checkpoint, the others under RUN/<variant>/); log_to: extra epoch sinks
     ("tensorboard") besides RUN/metrics.jsonl; features_in: where the feature tables live
     (auto, memory, disk: load_tables); parallel_seeds: the models side by side (spom.seeds).
+    With several seeds, the run's model's seeds are also saved as one model, RUN/ensemble
+    (spom.model.ensemble), measured like each seed.
     own_views: the variants that train on each training rollout's own view only, not on a
     build's further views of it (episodes with `of_episode`: extra cameras, orbit views).
     Under torchrun, each model is trained by all the processes together (spom.distributed)."""
@@ -187,7 +189,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                                              {**meta_base, **meta, "history": hist["history"], "metrics": dict(run)})
                 run["checkpoint"] = str(ckpt)
                 runs.append(run)
-                if not preset.train.unfreeze:  # kept for the seed ensemble
+                if variant == variants[0] and not preset.train.unfreeze:  # kept for the seed ensemble
                     trained_models.append(model)
             best = max(runs, key=lambda r: r["valid_accuracy"])  # selection never looks at test
             copy_dir(best["checkpoint"], vdir / "checkpoint")
@@ -208,7 +210,9 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                 save_report(best["test"], vdir / "test_report.json", test_eps, test_probs[variant, best["seed"]])
             if ood:
                 entry["held_out"] = {s: held_out_summary([r["held_out"][s] for r in runs]) for s in ood}
-            if len(runs) > 1 and not preset.train.unfreeze:  # fine-tuned members: each its own backbone copy
+            # The run's model only (its baselines are reported per seed); not of fine-tuned
+            # backbones (each member would carry its own copy)
+            if variant == variants[0] and len(runs) > 1 and not preset.train.unfreeze:
                 entry["ensemble"] = seed_ensemble(trained_models, runs, vdir / "ensemble", vpreset.to_dict(),
                                                   meta_base, tables["valid"], assess, precision)
             summary["models"][variant] = entry
