@@ -99,3 +99,33 @@ def test_only_models_of_one_recipe_make_an_ensemble(trained_run):
     b.cfg = dataclasses.replace(b.cfg, dropout=0.0)
     with pytest.raises(SpomError, match="differ in decoder config"):
         SeedEnsemble.of([a, b], [1.0, 1.0])
+
+
+def test_spom_ensemble_makes_from_seeds_trained_apart_the_model_train_makes(trained_run, synthetic_dataset,
+                                                                             tmp_path, capsys):
+    seeds = [trained_run / f"seed{s}" / "checkpoint" for s in (0, 1)]
+    code, out, err = run(capsys, "ensemble", "--checkpoints", *seeds, "--data", synthetic_dataset,
+                         "--cache", tmp_path / "cache", "--out", tmp_path / "ens")
+    assert code == 0, err
+    assert f"ensemble of 2 (seeds [0, 1]): {tmp_path / 'ens'}, validation accuracy" in out
+    made, trained = spom.load(tmp_path / "ens"), spom.load(trained_run / "ensemble")
+    assert made.config["ensemble"]["members_from"] == [str(s) for s in seeds]
+    assert made.config["ensemble"]["calibrated_on"]["root"] == str(synthetic_dataset)
+    assert made.temperature == pytest.approx(trained.temperature)
+    assert made.config["operating_points"] == trained.config["operating_points"]
+    test = read_dataset(synthetic_dataset).split("test")
+    table = made.episode_table(test, progress=False)
+    assert made.probs(table) == pytest.approx(trained.probs(table), abs=1e-6)
+
+
+@pytest.mark.parametrize("which, message", [
+    (["seed0"], "--checkpoints: an ensemble needs at least two"),
+    (["seed0", "ensemble"], "is a seed ensemble already; give the checkpoints of its seeds"),
+])
+def test_spom_ensemble_refuses_what_is_no_ensemble_in_one_line(trained_run, synthetic_dataset, tmp_path, capsys,
+                                                               which, message):
+    checkpoints = [trained_run / w / "checkpoint" if w.startswith("seed") else trained_run / w for w in which]
+    code, _, err = run(capsys, "ensemble", "--checkpoints", *checkpoints, "--data", synthetic_dataset,
+                       "--cache", tmp_path / "cache", "--out", tmp_path / "ens")
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "ens").exists()

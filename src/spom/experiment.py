@@ -108,8 +108,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                           disable=None if show else True, leave=False):
                 frame_table(pool, e, cache)
     t_features = time.time() - started
-    # held-out splits (cameras, tasks, platform training never saw): reported beside test
-    ood = [s for s in OOD_SPLITS if ds.splits.get(s) and all(e.label is not None for e in ds.split(s))]
+    ood = held_out_splits(ds)
     train_eps = ds.split("train")
     training = dict.fromkeys(variants, (tables["train"], [e.task for e in train_eps]))
     if set(own_views) & set(variants):  # only then: a pass over the training episodes, maybe a copy
@@ -149,24 +148,7 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
         epochs = EpochLog(out, log_to)
     results = models(lambda variant, seed: _logged(epochs, variant, seed))  # a generator: nothing trains yet
 
-    def assess(model, temperature: float) -> tuple[dict, dict, np.ndarray | None]:
-        """What a trained model's checkpoint records: its metrics (test, held-out splits), its
-        calibration and decision fields, and its P(success) per test episode."""
-        valid = validation_scores(model, tables["valid"], temperature, precision)
-        meta = {"temperature": temperature, "validation": valid, "operating_points": operating_points(valid),
-                **choose_stream_confirm(model, pool, temperature, ds.split("valid"), cache, precision, preset)}
-        measured, probs = {}, None
-        if test_eps:
-            probs = probs_from_logits(predict_logits(model, tables["test"], precision=precision), temperature)
-            points = realised_table(STANDARD, valid["label"], valid["p_success"], [e.label for e in test_eps], probs)
-            sensitivity = instruction_sensitivity(model, tables["test"], [e.task for e in test_eps], temperature,
-                                                  THRESHOLD, precision)
-            measured["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points,
-                                                                         "instruction_sensitivity": sensitivity})
-        for split in ood:
-            measured.setdefault("held_out", {})[split] = held_out_scores(model, tables[split], ds.split(split),
-                                                                         temperature, precision)
-        return measured, meta, probs
+    assess = Assessor(tables, ds, pool, cache, precision, preset, ood)
 
     try:
         test_probs = {}  # (variant, seed) → P(success) per test episode: reports and paired comparisons
@@ -213,8 +195,9 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
             # The run's model only (its baselines are reported per seed); not of fine-tuned
             # backbones (each member would carry its own copy)
             if variant == variants[0] and len(runs) > 1 and not preset.train.unfreeze:
-                entry["ensemble"] = seed_ensemble(trained_models, runs, vdir / "ensemble", vpreset.to_dict(),
-                                                  meta_base, tables["valid"], assess, precision)
+                entry["ensemble"] = seed_ensemble(trained_models, [r["temperature"] for r in runs],
+                                                  [r["seed"] for r in runs], vdir / "ensemble", vpreset.to_dict(),
+                                                  meta_base, assess)
             summary["models"][variant] = entry
     finally:
         results.close()  # stops the workers of an interrupted run
@@ -228,19 +211,60 @@ def train_run(ds: Dataset, out, preset: Preset, seeds=(0,), variants=None, cache
                                     "models": round(time.time() - started - t_features, 1)}}
 
 
-def seed_ensemble(models, runs: list[dict], folder: Path, preset: dict, meta_base: dict, valid, assess,
-                  precision: str) -> dict:
-    """The seeds' models as one SeedEnsemble, its temperature fitted on validation, measured like
-    each seed (assess) and saved at `folder`; returns its summary entry."""
-    ens = SeedEnsemble.of(models, [r["temperature"] for r in runs])
-    temperature = fit_temperature(predict_logits(ens, valid, precision=precision), valid.labels)
+def held_out_splits(ds: Dataset) -> list[str]:
+    """The held-out splits (cameras, tasks, platform training never saw) reported beside test."""
+    return [s for s in OOD_SPLITS if ds.splits.get(s) and all(e.label is not None for e in ds.split(s))]
+
+
+@dataclasses.dataclass
+class Assessor:
+    """Measures a trained model on a run's feature tables (valid, test, the held-out splits):
+    what its checkpoint records."""
+
+    tables: dict
+    ds: Dataset
+    pool: BackbonePool
+    cache: FeatureCache
+    precision: str
+    preset: Preset
+    ood: list[str]
+
+    def __call__(self, model, temperature: float) -> tuple[dict, dict, np.ndarray | None]:
+        """(its metrics: test, held-out splits; its calibration and decision fields; its
+        P(success) per test episode, None without a test split)."""
+        tables, precision, test_eps = self.tables, self.precision, self.ds.splits.get("test")
+        valid = validation_scores(model, tables["valid"], temperature, precision)
+        meta = {"temperature": temperature, "validation": valid, "operating_points": operating_points(valid),
+                **choose_stream_confirm(model, self.pool, temperature, self.ds.split("valid"), self.cache, precision,
+                                        self.preset)}
+        measured, probs = {}, None
+        if test_eps:
+            probs = probs_from_logits(predict_logits(model, tables["test"], precision=precision), temperature)
+            points = realised_table(STANDARD, valid["label"], valid["p_success"], [e.label for e in test_eps], probs)
+            sensitivity = instruction_sensitivity(model, tables["test"], [e.task for e in test_eps], temperature,
+                                                  THRESHOLD, precision)
+            measured["test"] = episode_report(test_eps, probs, THRESHOLD, {"operating_points": points,
+                                                                         "instruction_sensitivity": sensitivity})
+        for split in self.ood:
+            measured.setdefault("held_out", {})[split] = held_out_scores(model, tables[split], self.ds.split(split),
+                                                                         temperature, precision)
+        return measured, meta, probs
+
+
+def seed_ensemble(models, temperatures: list[float], seeds: list, folder: Path, preset: dict, meta_base: dict,
+                  assess: Assessor, about: dict | None = None) -> dict:
+    """The models as one SeedEnsemble, its temperature fitted on validation, measured like each
+    seed and saved at `folder` (config "ensemble": members, seeds and `about`); returns its
+    summary entry."""
+    ens = SeedEnsemble.of(models, temperatures)
+    valid = assess.tables["valid"]
+    temperature = fit_temperature(predict_logits(ens, valid, precision=assess.precision), valid.labels)
     measured, meta, _ = assess(ens, temperature)
-    seeds = [r["seed"] for r in runs]
     correct = (np.array(meta["validation"]["p_success"]) >= THRESHOLD) == np.array(meta["validation"]["label"])
-    entry = {"seeds": seeds, "valid_accuracy": float(correct.mean()), "temperature": temperature, **measured}
-    ckpt = ens.save_pretrained(folder, preset, {**meta_base, **meta, "ensemble": {"members": len(models), "seeds": seeds},
-                                                "metrics": dict(entry)})
-    summary = {"seeds": seeds, "valid_accuracy": entry["valid_accuracy"], "checkpoint": str(ckpt)}
+    entry = {"seeds": list(seeds), "valid_accuracy": float(correct.mean()), "temperature": temperature, **measured}
+    ckpt = ens.save_pretrained(folder, preset, {**meta_base, **meta, "metrics": dict(entry),
+                                                "ensemble": {"members": len(models), "seeds": list(seeds), **(about or {})}})
+    summary = {"seeds": list(seeds), "valid_accuracy": entry["valid_accuracy"], "checkpoint": str(ckpt)}
     if "test" in measured:
         summary["test_accuracy"] = measured["test"]["accuracy"]
         summary["test_swap_accuracy"] = swap_accuracy(measured["test"])

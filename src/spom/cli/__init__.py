@@ -11,8 +11,8 @@ from spom.version import __version__
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from spom.cli import (bench, compare, data, demo, evaluate, features, judge, label, narrate, predict, push, serve,
-                          train, video)
+    from spom.cli import (bench, compare, data, demo, ensemble, evaluate, features, judge, label, narrate, predict,
+                          push, serve, train, video)
 
     p = argparse.ArgumentParser(prog="spom", description="Success prediction for robot manipulation "
                                 "(Contrastive λ-Repformer).")
@@ -20,8 +20,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING or ERROR")
     p.add_argument("--version", action="version", version=f"spom {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
-    for command in (data, train, evaluate, compare, predict, video, serve, narrate, features, label, judge, bench, demo,
-                    push):
+    for command in (data, train, ensemble, evaluate, compare, predict, video, serve, narrate, features, label, judge,
+                    bench, demo, push):
         command.register(sub)
     return p
 
