@@ -24,7 +24,8 @@ def test_the_ensemble_is_the_seeds_mean_probability(trained_run, synthetic_datas
     seeds = [spom.load(trained_run / f"seed{s}" / "checkpoint", device=device) for s in (0, 1)]
     assert isinstance(ens.model, SeedEnsemble) and ens.config["ensemble"] == {"members": 2, "seeds": [0, 1]}
     assert ens.config["format_version"] == 3 and "an ensemble of 2 seeds" in ens.config["model"]
-    assert "an ensemble of 2 seeds" in (trained_run / "ensemble" / "README.md").read_text()
+    card = (trained_run / "ensemble" / "README.md").read_text()
+    assert "an ensemble of 2 seeds" in card and "seeds [0, 1], validation accuracy" in card
     test = read_dataset(synthetic_dataset).split("test")
     table = ens.episode_table(test, progress=False)
     mean = np.mean([s.probs(table) for s in seeds], axis=0)

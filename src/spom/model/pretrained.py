@@ -337,10 +337,12 @@ def model_card(config: dict) -> str:
               + ", ".join(f"`{v}`" for v in config.get("backbones", {}).values()), ""]
     dataset = config.get("dataset", {})
     if dataset:
+        trained = (f"seeds {metrics.get('seeds')}, validation accuracy {_num(metrics.get('valid_accuracy'))}"
+                   if "ensemble" in config else
+                   f"seed {metrics.get('seed', '?')}, best validation accuracy {_num(metrics.get('valid_accuracy'))} "
+                   f"at epoch {metrics.get('best_epoch', '?')}")
         lines += ["## Training data", "", f"`{Path(dataset.get('root', '?')).name}` "
-                  f"(fingerprint `{dataset.get('fingerprint', '?')}`), seed {metrics.get('seed', '?')}, "
-                  f"best validation accuracy {_num(metrics.get('valid_accuracy'))} at epoch "
-                  f"{metrics.get('best_epoch', '?')}.", ""]
+                  f"(fingerprint `{dataset.get('fingerprint', '?')}`), {trained}.", ""]
     if test:
         lines += ["## Evaluation (test split)", "", "| metric | value |", "|---|---|"]
         lines += [f"| {k} | {_num(test.get(k))} |" for k in ("accuracy", "balanced_accuracy", "f1", "auroc",
