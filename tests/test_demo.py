@@ -41,6 +41,10 @@ def test_demo_end_to_end(tmp_path, capsys):
     unseen = report["seeds"]["contrastive"]["held_out"]["test-task"]
     assert unseen["n"] == 3 and set(unseen["per_task"]) <= set(DEFAULT_HELDOUT_TASKS)
     assert "SP-MW test-task split (held out: tasks " in text
+    # and the test episodes asked in sentences training never read
+    asked = report["seeds"]["contrastive"]["held_out"]["test-paraphrase"]
+    assert asked["n"] == report["n"] and 0 <= asked["accuracy"]["mean"] <= 1
+    assert "SP-MW test-paraphrase split (held out: instructions in sentences training never read)" in text
     # and every rollout of a platform training never saw (SP-Panda: 1 per 8 build episodes, at least 10)
     other = report["seeds"]["contrastive"]["held_out"]["test-platform"]
     assert other["n"] == 10 and set(other["per_platform"]) == {"panda-gym"}

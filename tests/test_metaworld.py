@@ -151,8 +151,10 @@ def test_cli_builds_and_reports_bad_task(tmp_path, capsys):
 
     out = tmp_path / "cli"
     assert main(["data", "metaworld", "--out", str(out), "--episodes", "3", "--tasks", "drawer-open",
-                 "--size", "32", "--frames", "2", "--workers", "1"]) == 0
-    assert len(json.loads((out / "info.json").read_text())) == 3 and (out / "card.json").exists()
+                 "--size", "32", "--frames", "2", "--workers", "1", "--heldout-paraphrases"]) == 0
+    info = json.loads((out / "info.json").read_text())
+    assert len([n for n in info if not n.endswith("-paraphrase")]) == 3 and (out / "card.json").exists()
+    assert json.loads((out / "card.json").read_text())["build"]["heldout_paraphrases"] is True
     capsys.readouterr()
     assert main(["data", "metaworld", "--out", str(tmp_path / "bad"), "--tasks", "drawer-opne"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -372,3 +374,42 @@ def test_orbit_views_add_training_views_from_unseen_directions(built, tmp_path):
     assert {k: v for k, v in files(grown).items() if k.startswith(("valid/", "test/"))} == \
         {k: v for k, v in files(built).items() if k.startswith(("valid/", "test/"))}
     assert json.loads((grown / "card.json").read_text())["build"]["orbit_views"] == 2
+
+
+def test_held_out_sentences_ask_every_test_episode_in_words_no_other_split_uses(built, tmp_path):
+    """test-paraphrase: each test episode's images and label again, its instruction task's
+    held-out sentence as the instruction. Added to a build made without it, the other splits'
+    bytes stay as they were; once there, a rerun without it is refused."""
+    import shutil
+
+    from spom.data.instructions import HELD_OUT_SENTENCES
+
+    out = tmp_path / "grown"
+    shutil.copytree(built, out)
+    grown = build_metaworld(out, workers=1, **{**ARGS, "heldout_paraphrases": True})
+    ds = read_dataset(grown, strict=True)
+    test, asked = ds.split("test"), ds.split("test-paraphrase")
+    assert [e.id for e in asked] == [f"{e.id}-paraphrase" for e in test] and test
+    for e, a in zip(test, asked):
+        assert a.extra["of_episode"] == e.id and a.label == e.label and a.failure_mode == e.failure_mode
+        assert a.instruction == HELD_OUT_SENTENCES[e.extra["instruction_task"]] != e.instruction
+        assert Path(a.before).read_bytes() == Path(e.before).read_bytes() and not a.frames
+        assert Path(a.after).read_bytes() == Path(e.after).read_bytes()
+    held_out = set(HELD_OUT_SENTENCES.values())
+    assert not {e.instruction for s in ("train", "valid", "test") for e in ds.split(s)} & held_out
+    assert {k: v for k, v in files(grown).items() if k.startswith(("train/", "valid/", "test/"))} == \
+        {k: v for k, v in files(built).items() if k.startswith(("train/", "valid/", "test/"))}
+    assert json.loads((grown / "card.json").read_text())["build"]["heldout_paraphrases"] is True
+    assert files(build_metaworld(tmp_path / "fresh", workers=2, **{**ARGS, "heldout_paraphrases": True})) \
+        == files(grown)
+    with pytest.raises(SpomError, match="another build"):
+        build_metaworld(out, workers=1, **ARGS)
+
+
+def test_every_task_has_a_held_out_sentence_of_its_own():
+    from spom.data.instructions import HELD_OUT_SENTENCES
+
+    assert set(HELD_OUT_SENTENCES) == set(INSTRUCTIONS)
+    every = [s for ss in INSTRUCTIONS.values() for s in ss]
+    assert not set(HELD_OUT_SENTENCES.values()) & set(every)
+    assert len(set(HELD_OUT_SENTENCES.values())) == len(HELD_OUT_SENTENCES)

@@ -113,3 +113,20 @@ def test_cli_mixes_and_names_a_malformed_source(sources, tmp_path, capsys):
     code, _, err = run(capsys, "data", "mix", a, broken, "--out", tmp_path / "mix2")
     assert code != 0 and len(err.strip().splitlines()) == 1 and "broken" in err and "unreadable image" in err
     assert not (tmp_path / "mix2").exists()
+
+
+def test_a_mix_whose_source_grew_is_written_anew_where_the_caller_owns_it(tmp_path):
+    """The demo's folder: a source that gained a split since (a newer spom's held-out sentences)
+    is mixed again rather than refused; the mix then holds the new split."""
+    a = write_synthetic(tmp_path / "a", counts=(("train", 8), ("valid", 4), ("test", 4)), source="sim-a")
+    b = write_synthetic(tmp_path / "b", counts=(("train", 8), ("valid", 4), ("test", 4)), seed=1, source="sim-b")
+    out = mix_datasets([a, b], tmp_path / "mix", link=True, progress=False)
+    with DatasetWriter(a) as w:
+        ep = read_dataset(a).split("test")[0]
+        w.write(f"{ep.id}-paraphrase", "test-paraphrase", "say it otherwise", ep.before, ep.after, ep.label,
+                {**ep.extra, "of_episode": ep.id})
+    with pytest.raises(SpomError, match="holds a mix of other datasets"):
+        mix_datasets([a, b], out, link=True, progress=False)
+    mixed = read_dataset(mix_datasets([a, b], out, link=True, progress=False, replace_stale=True), strict=True)
+    assert [e.instruction for e in mixed.split("test-paraphrase")] == ["say it otherwise"]
+    assert len(mixed.all_episodes()) == len(read_dataset(a).all_episodes()) + len(read_dataset(b).all_episodes())

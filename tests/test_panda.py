@@ -221,9 +221,10 @@ def test_cli_builds_and_reports_bad_task(tmp_path, capsys):
     out = tmp_path / "cli"
     assert main(["data", "panda", "--out", str(out), "--episodes", "3", "--tasks", "reach",
                  "--size", "32", "--frames", "2", "--workers", "1", "--camera", "side",
-                 "--heldout-cameras", "top"]) == 0
+                 "--heldout-cameras", "top", "--heldout-paraphrases"]) == 0
     assert len(json.loads((out / "info.json").read_text())) >= 3
     assert json.loads((out / "card.json").read_text())["build"]["camera"] == "side"
+    assert json.loads((out / "card.json").read_text())["build"]["heldout_paraphrases"] is True
     capsys.readouterr()
     assert main(["data", "panda", "--out", str(tmp_path / "bad"), "--tasks", "pussh"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -274,3 +275,26 @@ def test_a_new_simulation_prints_nothing_to_stdout(capfd):
     print("after")
     out, _ = capfd.readouterr()
     assert "argv[" not in out and out.endswith("after\n")
+
+
+def test_held_out_sentences_ask_every_test_episode_again_and_can_be_added(built, tmp_path):
+    from spom.data.panda.instructions import HELD_OUT_SENTENCES
+
+    assert set(HELD_OUT_SENTENCES) == set(INSTRUCTIONS)
+    assert not set(HELD_OUT_SENTENCES.values()) & {s for ss in INSTRUCTIONS.values() for s in ss}
+    out = tmp_path / "grown"
+    shutil.copytree(built, out)
+    grown = build_panda(out, workers=1, **{**ARGS, "heldout_paraphrases": True})
+    ds = read_dataset(grown, strict=True)
+    test, asked = ds.split("test"), ds.split("test-paraphrase")
+    assert [e.id for e in asked] == [f"{e.id}-paraphrase" for e in test] and test
+    for e, a in zip(test, asked):
+        assert (a.extra["of_episode"], a.label) == (e.id, e.label)
+        assert a.instruction == HELD_OUT_SENTENCES[e.extra["instruction_task"]]
+        assert Path(a.after).read_bytes() == Path(e.after).read_bytes()
+    def images(root):
+        return {k: v for k, v in files(root).items() if "/" in k and not k.startswith("test-paraphrase/")}
+
+    assert images(grown) == images(built)  # the other splits as they were
+    with pytest.raises(SpomError, match="another build"):  # once there, not dropped by a rerun
+        build_panda(out, workers=1, **ARGS)

@@ -52,11 +52,13 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     t0 = time.time()
     episodes = episodes or DEMO_EPISODES
     mw = build_metaworld(out / "sp-mw", episodes=episodes, seed=0, heldout_cameras=DEMO_HELDOUT_CAMERAS,
-                         heldout_tasks=DEFAULT_HELDOUT_TASKS, orbit_views=DEMO_ORBIT_VIEWS)
+                         heldout_tasks=DEFAULT_HELDOUT_TASKS, orbit_views=DEMO_ORBIT_VIEWS,
+                         heldout_paraphrases=True)
     # no videos: SP-Panda serves only as the zero-shot test (its videos would be 2/3 of its renders)
     panda = build_panda(out / "sp-panda", episodes=max(10, episodes // PANDA_SHARE), seed=0, frames=0)
     # trained on SP-MW alone: every SP-Panda rollout is a zero-shot test (split test-platform)
-    ds = read_dataset(mix_datasets([mw, panda], out / "data", test_platform="panda-gym", link=True), strict=True)
+    ds = read_dataset(mix_datasets([mw, panda], out / "data", test_platform="panda-gym", link=True,
+                                    replace_stale=True), strict=True)
     t_data = time.time() - t0
     preset = get_preset("offline")
     preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs or DEMO_EPOCHS))
@@ -130,6 +132,8 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
 
 
 def describe_held_out(ds, split: str) -> str:
+    if split == "test-paraphrase":
+        return "instructions in sentences training never read"
     field = {"test-camera": "camera", "test-task": "task", "test-platform": "platform"}[split]
     names = sorted({str(e.extra.get(field, "?")) for e in ds.split(split)})
     return f"{field}s " + ", ".join(names)

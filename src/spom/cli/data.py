@@ -33,6 +33,9 @@ def register(sub) -> None:
                     help="tasks training never sees: the build adds episodes of them (3 per 20) to the split "
                          "test-task, e.g. plate-slide-side plate-slide-back-side button-press sweep pick-out-of-hole "
                          "(the demo's; default: none)")
+    mw.add_argument("--heldout-paraphrases", action="store_true",
+                    help="also write every test episode, the same images and label, with a sentence of its task "
+                         "that no other split uses, to the split test-paraphrase (the demo's; default: off)")
     mw.add_argument("--randomize", choices=["none", "light", "full"], default="none",
                     help="per-episode camera pose, lighting and camera effects (blur, noise, JPEG, resolution); "
                          "before and after share them" + D)
@@ -59,6 +62,9 @@ def register(sub) -> None:
     pa.add_argument("--extra-cameras", nargs="*", default=[], metavar="CAMERA",
                     help="also write every training episode seen from each of these cameras, as more training "
                          "episodes: more viewpoints from the same rollouts, e.g. corner top (default: none)")
+    pa.add_argument("--heldout-paraphrases", action="store_true",
+                    help="also write every test episode, the same images and label, with a sentence of its task "
+                         "that no other split uses, to the split test-paraphrase (default: off)")
     pa.add_argument("--size", type=int, default=224, help="image width and height in pixels" + D)
     pa.add_argument("--seed", type=int, default=0, help="seed of every choice: same seed, same files" + D)
     pa.add_argument("--workers", type=int, default=2, help="parallel simulator processes" + D)
@@ -138,7 +144,8 @@ def metaworld(a) -> None:
     _wrote(build_metaworld(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size,
                            seed=a.seed, workers=a.workers, frames=a.frames, randomize=a.randomize,
                            heldout_cameras=a.heldout_cameras, heldout_tasks=a.heldout_tasks,
-                           extra_cameras=a.extra_cameras, orbit_views=a.orbit_views))
+                           extra_cameras=a.extra_cameras, orbit_views=a.orbit_views,
+                           heldout_paraphrases=a.heldout_paraphrases))
 
 
 def panda(a) -> None:
@@ -146,7 +153,7 @@ def panda(a) -> None:
 
     _wrote(build_panda(a.out, episodes=a.episodes, tasks=a.tasks, camera=a.camera, size=a.size, seed=a.seed,
                        workers=a.workers, frames=a.frames, heldout_cameras=a.heldout_cameras,
-                       extra_cameras=a.extra_cameras))
+                       extra_cameras=a.extra_cameras, heldout_paraphrases=a.heldout_paraphrases))
 
 
 def rt1(a) -> None:

@@ -77,6 +77,47 @@ INSTRUCTIONS: dict[str, tuple[str, ...]] = {
                          "take the puck out of the hole"),
 }
 
+# One more sentence per task, never drawn for train, valid or test: the split test-paraphrase
+# asks each test episode again in these words, which training never read (docs/data.md).
+HELD_OUT_SENTENCES: dict[str, str] = {
+    "drawer-open": "slide the drawer out",
+    "drawer-close": "slide the drawer closed",
+    "door-open": "pull open the door",
+    "door-close": "shut the door",
+    "window-open": "move the window to the open position",
+    "window-close": "move the window to the closed position",
+    "faucet-open": "twist the faucet handle to turn the water on",
+    "faucet-close": "twist the faucet handle to turn the water off",
+    "door-lock": "set the door lock to locked",
+    "door-unlock": "set the door lock to unlocked",
+    "coffee-push": "place the mug beneath the coffee machine",
+    "coffee-pull": "draw the mug back from the coffee machine",
+    "coffee-button": "hit the button of the coffee machine",
+    "plate-slide": "get the plate into the goal",
+    "plate-slide-back": "get the plate out of the goal",
+    "plate-slide-side": "get the plate into the goal sideways",
+    "plate-slide-back-side": "get the plate out of the goal sideways",
+    "button-press-topdown": "push down on the button from the top",
+    "button-press": "push the button straight in",
+    "dial-turn": "twist the dial",
+    "hammer": "knock the nail in with the hammer",
+    "pick-place": "grab the puck and set it on the target",
+    "push": "nudge the puck onto the target",
+    "shelf-place": "set the block on the shelf",
+    "bin-picking": "carry the block over to the other bin",
+    "assembly": "fit the ring over the peg",
+    "disassemble": "pull the ring up off the peg",
+    "stick-push": "push the bottle along with the stick",
+    "stick-pull": "drag the bottle toward you with the stick",
+    "peg-unplug-side": "draw the peg out of the hole",
+    "peg-insert-side": "put the peg in the hole",
+    "handle-pull-side": "raise the handle",
+    "handle-press-side": "lower the handle",
+    "basketball": "shoot the ball through the hoop",
+    "sweep": "knock the puck off the table",
+    "pick-out-of-hole": "get the puck out of the hole",
+}
+
 # Pairs that share a scene and undo each other (real Meta-World v3 tasks).
 _ANTONYM_PAIRS = (
     ("drawer-open", "drawer-close"),

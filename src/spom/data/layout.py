@@ -23,7 +23,7 @@ from spom.errors import SpomError
 SPLITS = ("train", "valid", "test")
 # Out-of-distribution test splits a builder may add (docs/data.md): episodes seen from
 # cameras training never used, of tasks it never saw, or from another robot and simulator.
-OOD_SPLITS = ("test-camera", "test-task", "test-platform")
+OOD_SPLITS = ("test-camera", "test-task", "test-paraphrase", "test-platform")
 
 
 def _episode_sort_key(name: str):

@@ -12,11 +12,12 @@ platform itself is compared on the test episodes among them (`mixed_from`).
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 from tqdm import tqdm
 
-from spom.data.build import resumable_build
+from spom.data.build import previous_build, resumable_build
 from spom.data.card import CARD_NAME
 from spom.data.io import read_json
 from spom.data.layout import fingerprint, read_dataset
@@ -49,10 +50,11 @@ def _tags(platforms: list[str]) -> list[str]:
 
 
 def mix_datasets(sources, out, test_platform: str | None = None, link: bool = False,
-                 progress: bool = True) -> Path:
+                 progress: bool = True, replace_stale: bool = False) -> Path:
     """Write the datasets at `sources` as one dataset at `out` (SP-RT-1 layout + card.json) and
     return `out`. Resumable like every build; a rerun with other sources, or sources whose
-    contents changed since, is refused."""
+    contents changed since, is refused, or with replace_stale (a folder only the caller writes,
+    such as the demo's) written anew."""
     sources = [Path(s) for s in sources]
     if len(sources) < 2:
         raise SpomError("spom data mix needs at least two datasets")
@@ -77,6 +79,8 @@ def mix_datasets(sources, out, test_platform: str | None = None, link: bool = Fa
                       **({"test_platform": test_platform} if test_platform else {})},
             "platforms": {p: sum(len(ds.all_episodes()) for ds, q in zip(datasets, platforms) if q == p)
                           for p in dict.fromkeys(platforms)}}
+    if replace_stale and previous_build(out) not in (None, card["build"]):
+        shutil.rmtree(out)  # a source grew since (a new held-out split): cheap to mix again
     plan = []  # (episode, its split in the mix, its name there, platform)
     for ds, platform, tag in zip(datasets, platforms, tags):
         for ep in ds.all_episodes():

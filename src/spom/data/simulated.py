@@ -18,6 +18,7 @@ from spom.data.workers import make_episodes
 from spom.errors import SpomError
 
 CAMERA_SPLIT = "test-camera"
+PARAPHRASE_SPLIT = "test-paraphrase"
 ORBIT = "orbit"  # the camera of an orbit view: the platform's render hook draws its pose
 SETTLE_STEPS = 10  # steps run after the first reported success before the label is read
 SUCCESS_TRIES = 10  # seeds the expert gets to succeed
@@ -67,6 +68,7 @@ class BuildOptions:
     heldout_cameras: tuple = ()  # each test episode also seen from one of them: split test-camera
     extra_cameras: tuple = ()  # each training episode also seen from each of them, as more training episodes
     orbit_views: int = 0  # and from this many cameras drawn around the table (camera ORBIT; SP-MW only)
+    heldout_paraphrases: bool = False  # each test episode also asked in a sentence training never read: split test-paraphrase
 
     def record(self, recipe: int) -> dict:
         """The options every simulator build records in card.json (a platform adds its own)."""
@@ -75,7 +77,8 @@ class BuildOptions:
                 "size": self.size, "seed": self.seed, "frames": self.frames,
                 # recorded where given, so builds made before the option still extend
                 **({"extra_cameras": list(self.extra_cameras)} if self.extra_cameras else {}),
-                **({"orbit_views": self.orbit_views} if self.orbit_views else {})}
+                **({"orbit_views": self.orbit_views} if self.orbit_views else {}),
+                **({"heldout_paraphrases": True} if self.heldout_paraphrases else {})}
 
 
 @dataclass
@@ -101,9 +104,10 @@ class Rollout:
 
 
 def episode_names(plan: Plan, opts: BuildOptions) -> list[str]:
-    """The episodes a plan writes: itself, its held-out-camera copy (test only) and its copies
-    from the extra cameras and orbit views (train only)."""
+    """The episodes a plan writes: itself, its held-out-camera and held-out-sentence copies (test
+    only) and its copies from the extra cameras and orbit views (train only)."""
     heldout = [f"{plan.name}-heldout"] if plan.split == "test" and opts.heldout_cameras else []
+    heldout += [f"{plan.name}-paraphrase"] if plan.split == "test" and opts.heldout_paraphrases else []
     extra = [f"{plan.name}-{c}" for c in opts.extra_cameras] + [f"{plan.name}-{ORBIT}{i}" for i in range(opts.orbit_views)]
     return [plan.name] + heldout + (extra if plan.split == "train" else [])
 
@@ -181,6 +185,10 @@ class EpisodeMaker:
         raise NotImplementedError
 
     def sentence(self, task: str, words: np.random.Generator) -> str:
+        raise NotImplementedError
+
+    def heldout_sentence(self, task: str) -> str:
+        """The task's sentence that train, valid and test never use (split test-paraphrase)."""
         raise NotImplementedError
 
     def render(self, env, states: list, camera: str, key: int, view: int, extra: dict) -> list:
@@ -263,6 +271,12 @@ class EpisodeMaker:
             cams = self.opts.heldout_cameras
             camera = cams[int(rng(self.opts.seed, 7, plan.key).integers(len(cams)))]
             episodes.append(copy(f"{plan.name}-heldout", CAMERA_SPLIT, camera, 1))
+        if plan.split == "test" and self.opts.heldout_paraphrases:
+            # the same images and label, in words training never read: a paired measure of phrasing
+            other = {**extra, "of_episode": plan.name, "sentence": "held_out"}
+            other.pop("success_frame", None)
+            episodes.append({**episode, "name": f"{plan.name}-paraphrase", "split": PARAPHRASE_SPLIT,
+                             "instruction": self.heldout_sentence(said), "extra": other, "frames": []})
         if plan.split == "train":  # more viewpoints for training without more simulation
             episodes += [copy(f"{plan.name}-{c}", "train", c, 2 + i) for i, c in enumerate(self.opts.extra_cameras)]
             # views 100 on: adding extra cameras to a build leaves its orbit views as they were

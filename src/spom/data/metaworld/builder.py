@@ -12,7 +12,7 @@ from pathlib import Path
 
 from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, heldout_task_episodes, plan_episodes,
                              previous_build, resumable_build, rng)
-from spom.data.instructions import INSTRUCTIONS, paraphrase, swap_task
+from spom.data.instructions import HELD_OUT_SENTENCES, INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
 from spom.data.metaworld.scene import LEVELS, camera_effects, draw_orbit, draw_scene
 from spom.data.metaworld.sim import CAMERAS, TaskEnv, quiet_simulator, require_simulator
@@ -75,6 +75,9 @@ class _EpisodeMaker(EpisodeMaker):
     def sentence(self, task: str, words) -> str:
         return paraphrase(task, words)
 
+    def heldout_sentence(self, task: str) -> str:
+        return HELD_OUT_SENTENCES[task]
+
     def render(self, env: TaskEnv, states: list, camera: str, key: int, view: int, extra: dict) -> list:
         """Under the episode's scene draws, recorded in extra["scene"] when randomised; an orbit
         view's camera drawn away from the held-out cameras, recorded in extra["orbit"]."""
@@ -97,7 +100,7 @@ def _strip_v3(task: str) -> str:
 def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str] = "corner",
                     size: int = 224, seed: int = 0, workers: int = 2, frames: int = 16,
                     progress: bool = True, randomize: str = "none", heldout_cameras=(), heldout_tasks=(),
-                    extra_cameras=(), orbit_views: int = 0) -> Path:
+                    extra_cameras=(), orbit_views: int = 0, heldout_paraphrases: bool = False) -> Path:
     """Build SP-MW at `out` (SP-RT-1 layout + card.json) and return `out`.
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
@@ -117,6 +120,9 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
     distance, field of view, look-at point; scene.py), each at least scene.AZIMUTH_GAP degrees in
     azimuth from every held-out camera (names `<episode>-orbit<i>`, camera `orbit`, the draw in
     `orbit`).
+    heldout_paraphrases: every test episode is also written, the same images and label, with its
+    instruction task's held-out sentence (instructions.HELD_OUT_SENTENCES, which no other split
+    uses) to the split `test-paraphrase` (name `<episode>-paraphrase`, field `of_episode`).
     """
     cameras, heldout, extra = check_cameras(camera, heldout_cameras, CAMERAS, "Meta-World", extra_cameras)
     unseen = check_tasks(heldout_tasks, (), INSTRUCTIONS, "Meta-World", "--heldout-tasks", _strip_v3)
@@ -127,7 +133,8 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
                     size=check_int("size", size, 16, 4096),
                     frames=check_frames(frames), randomize=randomize, heldout_cameras=heldout,
                     heldout_tasks=unseen, extra_cameras=extra,
-                    orbit_views=check_int("orbit-views", orbit_views, 0, 100))
+                    orbit_views=check_int("orbit-views", orbit_views, 0, 100),
+                    heldout_paraphrases=bool(heldout_paraphrases))
     for t in set(opts.tasks) & set(unseen):
         raise SpomError(f"--heldout-tasks {t}: also a training task (--tasks); a held-out task is one training "
                         "never sees")
@@ -150,12 +157,12 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
         """What must match to continue a build: a larger `episodes` extends it, and held-out
         cameras or tasks and extra cameras may be added to one made without them (a demo folder
         from before they existed)."""
-        addable = ("heldout_cameras", "heldout_tasks", "extra_cameras", "orbit_views")
+        addable = ("heldout_cameras", "heldout_tasks", "extra_cameras", "orbit_views", "heldout_paraphrases")
         keys = [k for k in {**build_options, **previous} if k != "episodes" and (k not in addable or previous.get(k))]
         return {k: (build or {}).get(k) for k in keys}
 
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
-                         "frames, randomize, held-out cameras or tasks, extra cameras or orbit views); use another --out folder or the original options",
+                         "frames, randomize, held-out cameras, tasks or sentences, extra cameras or orbit views); use another --out folder or the original options",
                          key=options) as writer:
         write_episodes(writer, _plan(opts, episodes), opts.tasks + opts.heldout_tasks, _EpisodeMaker, opts,
                        quiet_simulator, workers, progress, "SP-MW", "Meta-World")

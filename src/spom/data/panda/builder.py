@@ -15,7 +15,7 @@ from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, plan_e
                              resumable_build, rng)
 from spom.data.panda.failures import DROP_TASKS, Actor, degraded_rollout, modes_for
 from spom.data.instructions import paraphrase
-from spom.data.panda.instructions import INSTRUCTIONS, swap_task
+from spom.data.panda.instructions import HELD_OUT_SENTENCES, INSTRUCTIONS, swap_task
 from spom.data.panda.sim import CAMERAS, TASKS, TaskEnv, quiet_simulator, require_simulator
 from spom.data.simulated import BuildOptions, EpisodeMaker, check_cameras, check_tasks, write_episodes
 from spom.errors import SpomError
@@ -71,13 +71,16 @@ class _EpisodeMaker(EpisodeMaker):
     def sentence(self, task: str, words) -> str:
         return paraphrase(task, words, INSTRUCTIONS)
 
+    def heldout_sentence(self, task: str) -> str:
+        return HELD_OUT_SENTENCES[task]
+
     def render(self, env: TaskEnv, states: list, camera: str, key: int, view: int, extra: dict) -> list:
         return [env.render(s, camera) for s in states]
 
 
 def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = DEFAULT_CAMERA,
                 size: int = 224, seed: int = 0, workers: int = 2, frames: int = 16,
-                progress: bool = True, heldout_cameras=(), extra_cameras=()) -> Path:
+                progress: bool = True, heldout_cameras=(), extra_cameras=(), heldout_paraphrases: bool = False) -> Path:
     """Build SP-Panda at `out` (SP-RT-1 layout + card.json) and return `out`.
 
     Resumable: episodes already written are kept, so rerunning an interrupted build finishes it
@@ -89,11 +92,13 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
     training one), before and after only, to the split `test-camera` (name `<episode>-heldout`,
     field `of_episode`). extra_cameras: every training episode is also written seen from each of
     these cameras, as one more training episode each (name `<episode>-<camera>`).
+    heldout_paraphrases: every test episode is also written, the same images and label, with its
+    instruction task's held-out sentence (no other split uses it) to the split `test-paraphrase`.
     """
     cameras, heldout, extra = check_cameras(camera, heldout_cameras, CAMERAS, "SP-Panda", extra_cameras)
     opts = BuildOptions(seed=check_int("seed", seed, 0), tasks=check_tasks(tasks, DEFAULT_TASKS, TASKS, "panda-gym"), cameras=cameras,
                     size=check_int("size", size, 16, 4096), frames=check_frames(frames),
-                    heldout_cameras=heldout, extra_cameras=extra)
+                    heldout_cameras=heldout, extra_cameras=extra, heldout_paraphrases=bool(heldout_paraphrases))
     check_int("episodes", episodes, 0, MAX_EPISODES)
     check_int("workers", workers, 1)
     require_simulator()  # before the output folder is made or any worker started
@@ -104,11 +109,14 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
             "build": {"episodes": max(episodes, previous.get("episodes", 0)), **build_options}}
 
     def options(build: dict | None) -> dict:
-        """What must match to continue a build: a larger `episodes` extends it."""
-        return {k: (build or {}).get(k) for k in build_options}
+        """What must match to continue a build: a larger `episodes` extends it, and held-out
+        sentences may be added to one made without them."""
+        keys = [k for k in {**build_options, **previous} if k != "episodes"
+                and (k != "heldout_paraphrases" or previous.get(k))]
+        return {k: (build or {}).get(k) for k in keys}
 
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
-                         "frames, held-out or extra cameras); use another --out folder or the original options",
+                         "frames, held-out or extra cameras, held-out sentences); use another --out folder or the original options",
                          key=options) as writer:
         write_episodes(writer, _plan(opts, episodes), opts.tasks, _EpisodeMaker, opts, quiet_simulator, workers,
                        progress, "SP-Panda", "panda-gym")

@@ -25,6 +25,15 @@ INSTRUCTIONS: dict[str, tuple[str, ...]] = {
               "place the blue cube at the target and stack the green one on it"),
 }
 
+# One more sentence per task, never drawn for train, valid or test (split test-paraphrase).
+HELD_OUT_SENTENCES: dict[str, str] = {
+    "reach": "bring the gripper over the target",
+    "push": "nudge the cube onto the target",
+    "slide": "glide the puck over to the target",
+    "pick-and-place": "grab the cube and set it on the target",
+    "stack": "set the green cube on top of the blue cube",
+}
+
 # Tasks whose sentences could be true of an episode of the key task (besides its own): never
 # swapped in. Reach's scene has no object, slide's a puck, the others cubes.
 _TRUE_OF = {
