@@ -125,6 +125,22 @@ def preset_file(folder, preset) -> str:
     return str(path)
 
 
+def check_held_out_sentences(ds, sentences: dict) -> None:
+    """A build's test-paraphrase split: every test episode again, the same images and label,
+    in its instruction task's held-out sentence (`sentences`), never a frame; and no train,
+    valid or test episode says a held-out sentence."""
+    from pathlib import Path
+
+    test, asked = ds.split("test"), ds.split("test-paraphrase")
+    assert [e.id for e in asked] == [f"{e.id}-paraphrase" for e in test] and test
+    for e, a in zip(test, asked):
+        assert (a.extra["of_episode"], a.label, a.failure_mode) == (e.id, e.label, e.failure_mode)
+        assert a.instruction == sentences[e.extra["instruction_task"]] != e.instruction
+        assert Path(a.before).read_bytes() == Path(e.before).read_bytes() and not a.frames
+        assert Path(a.after).read_bytes() == Path(e.after).read_bytes()
+    assert not {e.instruction for s in ("train", "valid", "test") for e in ds.split(s)} & set(sentences.values())
+
+
 def interrupt_build(tmp_path, out, call: str, sig, prelude: str = "") -> None:
     """Run `call` (a builder call writing to `out`) as a script in its own process group, so
     SIGINT reaches its workers too, as Ctrl-C in a terminal does; send `sig` once two episode

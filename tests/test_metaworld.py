@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from conftest import interrupt_build
+from conftest import check_held_out_sentences, interrupt_build
 
 from spom.data import read_dataset
 from spom.data.instructions import ANTONYMS, INSTRUCTIONS, swap_task
@@ -387,16 +387,7 @@ def test_held_out_sentences_ask_every_test_episode_in_words_no_other_split_uses(
     out = tmp_path / "grown"
     shutil.copytree(built, out)
     grown = build_metaworld(out, workers=1, **{**ARGS, "heldout_paraphrases": True})
-    ds = read_dataset(grown, strict=True)
-    test, asked = ds.split("test"), ds.split("test-paraphrase")
-    assert [e.id for e in asked] == [f"{e.id}-paraphrase" for e in test] and test
-    for e, a in zip(test, asked):
-        assert a.extra["of_episode"] == e.id and a.label == e.label and a.failure_mode == e.failure_mode
-        assert a.instruction == HELD_OUT_SENTENCES[e.extra["instruction_task"]] != e.instruction
-        assert Path(a.before).read_bytes() == Path(e.before).read_bytes() and not a.frames
-        assert Path(a.after).read_bytes() == Path(e.after).read_bytes()
-    held_out = set(HELD_OUT_SENTENCES.values())
-    assert not {e.instruction for s in ("train", "valid", "test") for e in ds.split(s)} & held_out
+    check_held_out_sentences(read_dataset(grown, strict=True), HELD_OUT_SENTENCES)
     assert {k: v for k, v in files(grown).items() if k.startswith(("train/", "valid/", "test/"))} == \
         {k: v for k, v in files(built).items() if k.startswith(("train/", "valid/", "test/"))}
     assert json.loads((grown / "card.json").read_text())["build"]["heldout_paraphrases"] is True

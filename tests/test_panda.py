@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from conftest import interrupt_build
+from conftest import check_held_out_sentences, interrupt_build
 
 pytest.importorskip("pybullet")
 pytest.importorskip("panda_gym")
@@ -285,13 +285,8 @@ def test_held_out_sentences_ask_every_test_episode_again_and_can_be_added(built,
     out = tmp_path / "grown"
     shutil.copytree(built, out)
     grown = build_panda(out, workers=1, **{**ARGS, "heldout_paraphrases": True})
-    ds = read_dataset(grown, strict=True)
-    test, asked = ds.split("test"), ds.split("test-paraphrase")
-    assert [e.id for e in asked] == [f"{e.id}-paraphrase" for e in test] and test
-    for e, a in zip(test, asked):
-        assert (a.extra["of_episode"], a.label) == (e.id, e.label)
-        assert a.instruction == HELD_OUT_SENTENCES[e.extra["instruction_task"]]
-        assert Path(a.after).read_bytes() == Path(e.after).read_bytes()
+    check_held_out_sentences(read_dataset(grown, strict=True), HELD_OUT_SENTENCES)
+
     def images(root):
         return {k: v for k, v in files(root).items() if "/" in k and not k.startswith("test-paraphrase/")}
 

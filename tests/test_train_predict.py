@@ -149,16 +149,18 @@ def dataclasses_replace_labels(table):
 
 
 
-def _grounded_dataset(root):
+def _grounded_dataset(root, paraphrased: bool = False):
     """Two tasks whose successes look different (the top or the bottom half lights up), so an
     episode's instruction decides its label; failures leave the image unchanged, and half the
-    validation successes are asked with the other task's instruction (label failure)."""
+    validation successes are asked with the other task's instruction (label failure).
+    paraphrased: each task said in two sentences, and a quarter of all successes swapped."""
     import numpy as np
 
     from spom.data.layout import DatasetWriter
 
-    rng = np.random.default_rng(0)
-    sentences = {"drawer-open": "open the drawer", "drawer-close": "close the drawer"}
+    rng = np.random.default_rng(int(paraphrased))
+    sentences = {"drawer-open": ("open the drawer", "pull the drawer out")[:1 + paraphrased],
+                 "drawer-close": ("close the drawer", "push the drawer in")[:1 + paraphrased]}
     with DatasetWriter(root) as w:
         for n in range(64):
             task = list(sentences)[n % 2]
@@ -167,10 +169,11 @@ def _grounded_dataset(root):
             after = before.copy()
             if success:
                 after[:24 if task == "drawer-open" else 48][24 if task == "drawer-close" else 0:] = 255
-            swap = success and n >= 48 and n % 4 < 2
-            said = list(sentences)[(n + swap) % 2]
-            w.write(f"episode{n}", "train" if n < 48 else "valid", sentences[said], before, after, success and not swap,
-                    {"task": task, "failure_mode": "instruction_swap" if swap else None if success else "early_stop"})
+            swap = success and (n % 8 < 2 if paraphrased else n >= 48 and n % 4 < 2)
+            said = sentences[list(sentences)[(n + swap) % 2]]
+            w.write(f"episode{n}", "train" if n < 48 else "valid", said[(n // 2) % len(said)], before, after,
+                    success and not swap, {"task": task, "failure_mode": "instruction_swap" if swap else
+                                           None if success else "early_stop"})
     return read_dataset(root)
 
 
@@ -194,8 +197,9 @@ def test_the_grounding_objective_pairs_true_successes_with_swapped_instructions(
     candidates = swap_candidates(train, tasks)
     on, off = preset.train, dataclasses.replace(preset.train, grounding_margin=0.0)  # the offline default: on
     assert on.grounding_margin == 1.0
-    for (idx, instr), target, pairs in epoch_batches(train, on, np.random.default_rng(0), candidates):
+    for (idx, instr), target, pairs, grounded in epoch_batches(train, on, np.random.default_rng(0), candidates):
         n = len(target)
+        assert grounded == len(pairs)  # no paraphrase asks without paraphrase_weight
         assert len(idx) == n and len(instr) == n + len(pairs) and bool((target[pairs] == 1).all())
         assert all(int(instr[n + k]) in candidates[int(idx[p])] for k, p in enumerate(pairs))
 
@@ -207,6 +211,67 @@ def test_the_grounding_objective_pairs_true_successes_with_swapped_instructions(
     assert swapped_validation_accuracy(on) > swapped_validation_accuracy(off)
     with pytest.raises(SpomError, match="train.grounding_margin"):
         dataclasses.replace(preset.train, grounding_margin=-1.0)
+
+
+def test_paraphrase_consistency_asks_again_in_another_sentence_and_pulls_the_answers_together(tmp_path):
+    """train.paraphrase_weight: a sample asked in one of its task's sentences comes again in the
+    other (never a swap: no other task's sentence), and training with the term brings a sample's
+    success margins under its task's two sentences closer than training without it."""
+    import dataclasses
+
+    import numpy as np
+    import torch
+
+    from conftest import tiny_preset
+    from spom.experiment import load_tables, resolve_representation
+    from spom.distributed import Group
+    from spom.train import epoch_batches, fit, paraphrase_candidates, predict_logits, swap_candidates
+
+    ds = _grounded_dataset(tmp_path / "data", paraphrased=True)
+    preset = resolve_representation(tiny_preset(epochs=12), ds)
+    tables, _, _ = load_tables(ds, preset, tmp_path / "cache", progress=False)
+    train, valid = tables["train"], tables["valid"]
+    episodes = ds.split("train")
+    tasks = [e.task for e in episodes]
+    paraphrases = paraphrase_candidates(train, tasks)
+    sentences = {t: {train.instructions[int(train.instr_idx[i])] for i, e in enumerate(episodes)
+                     if e.task == t and e.label} for t in set(tasks)}
+    for e, own, other in zip(episodes, train.instr_idx.tolist(), paraphrases):
+        if e.failure_mode == "instruction_swap":  # asked in the other task's words: nothing to agree with
+            assert other == []
+        else:
+            assert {train.instructions[j] for j in other} == sentences[e.task] - {train.instructions[own]} and other
+    cfg = dataclasses.replace(preset.train, paraphrase_weight=1.0)
+    candidates = swap_candidates(train, tasks)
+    for (idx, instr), target, asked, grounded in epoch_batches(train, cfg, np.random.default_rng(0), candidates,
+                                                               paraphrases):
+        n, para = len(target), asked[grounded:]
+        assert len(instr) == n + len(asked) and len(para) > 0
+        assert all(int(instr[n + grounded + k]) in paraphrases[int(idx[p])] for k, p in enumerate(para))
+
+    # each valid episode of a task asked in both of that task's training sentences
+    sentence_of = {s: i for i, s in enumerate(valid.instructions)}
+    both = {t: sorted(v) for t, v in sentences.items()}
+    rows, first, second = [], [], []
+    for i, e in enumerate(ds.split("valid")):
+        a, b = both[e.task]
+        if a in sentence_of and b in sentence_of:
+            rows.append(i), first.append(sentence_of[a]), second.append(sentence_of[b])
+    assert rows
+    rows, first, second = torch.tensor(rows), torch.tensor(first), torch.tensor(second)
+
+    def disagreement(weight):
+        model, _ = fit(preset.decoder, dataclasses.replace(cfg, paraphrase_weight=weight), train, valid, tasks,
+                       progress=False)
+        margin = [(lambda z: z[:, 1] - z[:, 0])(predict_logits(model, valid, rows=rows, instr=instr))
+                  for instr in (first, second)]
+        return float((margin[0] - margin[1]).abs().mean())
+
+    assert disagreement(1.0) < disagreement(0.0)
+    with pytest.raises(SpomError, match="train.paraphrase_weight"):
+        dataclasses.replace(preset.train, paraphrase_weight=-0.5)
+    with pytest.raises(SpomError, match="train.paraphrase_weight: not with several processes"):
+        fit(preset.decoder, cfg, train, valid, tasks, progress=False, group=Group(0, 2, torch.device("cpu")))
 
 
 def test_cosine_schedule_takes_the_learning_rate_down_to_zero_over_the_run(tmp_path):

@@ -50,6 +50,10 @@ class TrainConfig:
     # of the cross-entropy. 0: off.
     grounding_margin: float = 1.0
     grounding_weight: float = 1.0
+    # Paraphrase consistency: each sample asked with one of its task's sentences is asked again
+    # with another that a success of its task has; the squared difference of the two success
+    # margins, times this weight, joins the loss. 0: off.
+    paraphrase_weight: float = 0.0
     seed: int = 0
     # Image backbones fine-tuned end to end with the decoder (the paper's unfrozen table; no
     # feature cache for them), at their own small learning rate.
@@ -72,7 +76,7 @@ class TrainConfig:
                 "train.weight_decay", "must be a number of at least 0", self.weight_decay)
         require(_number(self.swap_augment) and 0.0 <= self.swap_augment < 1.0, "train.swap_augment",
                 "must be a number in [0, 1)", self.swap_augment)
-        for name in ("grounding_margin", "grounding_weight"):
+        for name in ("grounding_margin", "grounding_weight", "paraphrase_weight"):
             v = getattr(self, name)
             require(_number(v) and math.isfinite(v) and v >= 0, f"train.{name}", "must be a number of at least 0", v)
         require(isinstance(self.unfreeze, list) and all(isinstance(n, str) and n for n in self.unfreeze),
@@ -156,6 +160,21 @@ def swap_candidates(table: FeatureTable, tasks: list[str | None], k: int = 3) ->
     return out
 
 
+def paraphrase_candidates(table: FeatureTable, tasks: list[str | None]) -> list[list[int]]:
+    """For each sample asked with one of its task's sentences (one that a success of its task
+    has: not a swap), that task's other such sentences; else none."""
+    good_for: dict[str | None, set[int]] = {}
+    for i, task in enumerate(tasks):
+        if task is not None and int(table.labels[i]) == 1:
+            good_for.setdefault(task, set()).add(int(table.instr_idx[i]))
+    out = []
+    for i, task in enumerate(tasks):
+        own = int(table.instr_idx[i])
+        same = good_for.get(task, set())
+        out.append(sorted(same - {own}) if own in same else [])
+    return out
+
+
 def make_optimizer(model: LambdaRepformer, cfg: TrainConfig):
     groups = model.param_groups(cfg.lr, cfg.weight_decay, cfg.backbone_lr)
     if cfg.optimizer == "adam":  # coupled L2, as the public code's torch.optim.Adam(weight_decay=0.1)
@@ -222,13 +241,16 @@ def projected_seconds(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTa
     return cfg.epochs * batches * full, full, False
 
 
-def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generator, candidates) -> list:
+def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generator, candidates,
+                  paraphrases=None) -> list:
     """One epoch's batches in training order: (sample indices, instruction indices), targets,
-    pairs. A fraction cfg.swap_augment of the successes get one of their swap candidates'
-    instructions and the label failure. With grounding, the successes left true (rows `pairs`)
-    are asked again after the batch's own rows (instruction len(targets) + k asks of sample
-    pairs[k]), each with one of its swap candidates' instructions: n samples, n + len(pairs)
-    instructions (the model's image_rows: image_rows(n, pairs))."""
+    asked, grounded. A fraction cfg.swap_augment of the successes get one of their swap
+    candidates' instructions and the label failure. With grounding, the successes left true
+    (asked[:grounded]) are asked again after the batch's own rows (instruction len(targets) + k
+    asks of sample asked[k]), each with one of its swap candidates' instructions; with
+    `paraphrases` (paraphrase_candidates), the rows still in their own words (asked[grounded:])
+    follow, each in another sentence of its task: n samples, n + len(asked) instructions (the
+    model's image_rows: image_rows(n, asked))."""
     order = torch.from_numpy(rng.permutation(len(train)))
     out = []
     for start in range(0, len(order), cfg.batch_size):
@@ -248,13 +270,26 @@ def epoch_batches(train: FeatureTable, cfg: TrainConfig, rng: np.random.Generato
                                  dtype=torch.long)
             swapped = [candidates[i][rng.integers(len(candidates[i]))] for i in idx[pairs].tolist()]
             instr = torch.cat([instr, torch.tensor(swapped, dtype=instr.dtype)])
-        out.append(((idx, instr), target, pairs))
+        para = torch.zeros(0, dtype=torch.long)
+        if paraphrases is not None:  # rows still asked with their own sentence, then another of their task's
+            para = torch.tensor([j for j, i in enumerate(idx.tolist())
+                                 if int(instr[j]) == int(train.instr_idx[i]) and paraphrases[i]], dtype=torch.long)
+            said = [paraphrases[i][rng.integers(len(paraphrases[i]))] for i in idx[para].tolist()]
+            instr = torch.cat([instr, torch.tensor(said, dtype=instr.dtype)])
+        out.append(((idx, instr), target, torch.cat([pairs, para]), len(pairs)))
     return out
 
 
 def image_rows(n: int, pairs: torch.Tensor) -> torch.Tensor | None:
     """The image row of each instruction of an epoch_batches batch: its own, then the pairs'."""
     return torch.cat([torch.arange(n), pairs]) if len(pairs) else None
+
+
+def paraphrase_loss(logits: torch.Tensor, n: int, rows: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """The squared difference of each row's success margin (rows[k]) and its paraphrase's (row
+    n + k): their mean, times the weight."""
+    s = (logits[:, 1] - logits[:, 0]).float()
+    return cfg.paraphrase_weight * (s[rows] - s[n:]).pow(2).mean()
 
 
 def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: TrainConfig,
@@ -271,12 +306,12 @@ def _process_share(batch, group):
     """This process's part of an epoch_batches batch: its contiguous slice of the batch's samples
     and their instructions, then the pair instructions of the successes in it (renumbered into
     the slice)."""
-    (idx, instr), target, pairs = batch
+    (idx, instr), target, pairs, _ = batch  # no paraphrase asks here (fit refuses them)
     n = len(target)
     mine = group.share(n)
     keep = torch.tensor([k for k, p in enumerate(pairs.tolist()) if mine.start <= p < mine.stop], dtype=torch.long)
     return (idx[mine], torch.cat([instr[:n][mine], instr[n + keep]])), (target, mine), \
-        (pairs[keep] - mine.start, len(pairs))
+        (pairs[keep] - mine.start, len(pairs)), None
 
 
 def set_schedule(opt, base: list[float], cfg: TrainConfig, progress: float) -> None:
@@ -294,6 +329,8 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     and its history. With fine-tuned backbones, the tables hold their pixels and the pool
     supplies the backbones. on_epoch(record) is called after every epoch (metrics.jsonl).
     group: this process's spom.distributed.Group when several train the model together."""
+    if cfg.paraphrase_weight > 0 and group is not None:
+        raise SpomError("train.paraphrase_weight: not with several processes training one model yet (torchrun)")
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -312,6 +349,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
     counts = torch.tensor([n_neg + s * n_pos, (1 - s) * n_pos]).clamp(min=1.0)
     weights = (counts.sum() / counts).to(device)
     candidates = swap_candidates(train, train_tasks) if cfg.swap_augment > 0 or cfg.grounding_margin > 0 else None
+    paraphrases = paraphrase_candidates(train, train_tasks) if cfg.paraphrase_weight > 0 else None
     best = {"valid_accuracy": -1.0, "epoch": -1}
     best_state = None
     history = []
@@ -321,20 +359,24 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
         model.train()
         total = 0.0
         # The next batch's features are read (from the feature store: disk) while this one trains.
-        batches = epoch_batches(train, cfg, rng, candidates)
+        batches = epoch_batches(train, cfg, rng, candidates, paraphrases)
         if group is not None:  # this process's slice of each batch (every slice non-empty)
             batches = [_process_share(b, group) for b in batches if len(b[1]) >= group.world]
-        for step, (((idx, _), target, pairs), inputs) in enumerate(prefetched(batches, lambda b: train.batch(*b[0]))):
+        for step, (((idx, _), target, asked, grounded), inputs) in enumerate(prefetched(batches, lambda b: train.batch(*b[0]))):
+            pairs, para = (asked[:grounded], asked[grounded:]) if group is None else (asked, None)
             set_schedule(opt, base_lr, cfg, (epoch + step / len(batches)) / cfg.epochs)
             pair_rows = pairs if group is None else pairs[0]
-            rows = image_rows(len(idx), pair_rows)
+            rows = image_rows(len(idx), pair_rows if group is not None else asked)
             with autocast(device, precision):
                 logits = model(*on_device(inputs, device), None if rows is None else rows.to(device))
                 if group is None:
                     n = len(target)
                     loss = F.cross_entropy(logits[:n].float(), target.to(device), weight=weights)
                     if len(pairs):
-                        loss = loss + grounding_loss(logits, n, pairs.to(device), cfg)
+                        loss = loss + grounding_loss(logits[:n + len(pairs)], n, pairs.to(device), cfg)
+                    if len(para):
+                        loss = loss + paraphrase_loss(torch.cat([logits[:n], logits[n + len(pairs):]]), n,
+                                                      para.to(device), cfg)
                 else:  # the whole batch's loss: this slice's weighted sum over all weights, its pairs' over all pairs
                     whole, mine = target[0].to(device), target[1]
                     m = mine.stop - mine.start
