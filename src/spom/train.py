@@ -143,10 +143,7 @@ def swap_candidates(table: FeatureTable, tasks: list[str | None], k: int = 3) ->
     else:  # sources of different widths: each normalised, side by side
         pooled = F.normalize(torch.cat([F.normalize(m, dim=-1) for m in means], -1), dim=-1)
     sim = pooled @ pooled.T
-    good_for: dict[str | None, set[int]] = {}
-    for i, task in enumerate(tasks):
-        if table.labels is not None and int(table.labels[i]) == 1:
-            good_for.setdefault(task, set()).add(int(table.instr_idx[i]))
+    good_for = success_instructions(table, tasks)
     by_task: dict[tuple, list[int]] = {}
     out = []
     for i, task in enumerate(tasks):
@@ -160,17 +157,23 @@ def swap_candidates(table: FeatureTable, tasks: list[str | None], k: int = 3) ->
     return out
 
 
-def paraphrase_candidates(table: FeatureTable, tasks: list[str | None]) -> list[list[int]]:
-    """For each sample asked with one of its task's sentences (one that a success of its task
-    has: not a swap), that task's other such sentences; else none."""
+def success_instructions(table: FeatureTable, tasks: list[str | None]) -> dict[str | None, set[int]]:
+    """Each task's instructions that a success of it is asked with (none without labels)."""
     good_for: dict[str | None, set[int]] = {}
     for i, task in enumerate(tasks):
-        if task is not None and int(table.labels[i]) == 1:
+        if table.labels is not None and int(table.labels[i]) == 1:
             good_for.setdefault(task, set()).add(int(table.instr_idx[i]))
+    return good_for
+
+
+def paraphrase_candidates(table: FeatureTable, tasks: list[str | None]) -> list[list[int]]:
+    """For each sample asked with one of its task's sentences (one that a success of its task
+    has: not a swap), that task's other such sentences; else (or without a task name) none."""
+    good_for = success_instructions(table, tasks)
     out = []
     for i, task in enumerate(tasks):
         own = int(table.instr_idx[i])
-        same = good_for.get(task, set())
+        same = good_for.get(task, set()) if task is not None else set()
         out.append(sorted(same - {own}) if own in same else [])
     return out
 
@@ -285,11 +288,11 @@ def image_rows(n: int, pairs: torch.Tensor) -> torch.Tensor | None:
     return torch.cat([torch.arange(n), pairs]) if len(pairs) else None
 
 
-def paraphrase_loss(logits: torch.Tensor, n: int, rows: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+def paraphrase_loss(logits: torch.Tensor, first: int, rows: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
     """The squared difference of each row's success margin (rows[k]) and its paraphrase's (row
-    n + k): their mean, times the weight."""
+    first + k, the last rows): their mean, times the weight."""
     s = (logits[:, 1] - logits[:, 0]).float()
-    return cfg.paraphrase_weight * (s[rows] - s[n:]).pow(2).mean()
+    return cfg.paraphrase_weight * (s[rows] - s[first:]).pow(2).mean()
 
 
 def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: TrainConfig,
@@ -363,27 +366,26 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
         if group is not None:  # this process's slice of each batch (every slice non-empty)
             batches = [_process_share(b, group) for b in batches if len(b[1]) >= group.world]
         for step, (((idx, _), target, asked, grounded), inputs) in enumerate(prefetched(batches, lambda b: train.batch(*b[0]))):
-            pairs, para = (asked[:grounded], asked[grounded:]) if group is None else (asked, None)
             set_schedule(opt, base_lr, cfg, (epoch + step / len(batches)) / cfg.epochs)
-            pair_rows = pairs if group is None else pairs[0]
-            rows = image_rows(len(idx), pair_rows if group is not None else asked)
+            rows = image_rows(len(idx), asked if group is None else asked[0])
             with autocast(device, precision):
                 logits = model(*on_device(inputs, device), None if rows is None else rows.to(device))
                 if group is None:
                     n = len(target)
+                    pairs, para = asked[:grounded], asked[grounded:]
                     loss = F.cross_entropy(logits[:n].float(), target.to(device), weight=weights)
                     if len(pairs):
                         loss = loss + grounding_loss(logits[:n + len(pairs)], n, pairs.to(device), cfg)
                     if len(para):
-                        loss = loss + paraphrase_loss(torch.cat([logits[:n], logits[n + len(pairs):]]), n,
-                                                      para.to(device), cfg)
+                        loss = loss + paraphrase_loss(logits, n + len(pairs), para.to(device), cfg)
                 else:  # the whole batch's loss: this slice's weighted sum over all weights, its pairs' over all pairs
                     whole, mine = target[0].to(device), target[1]
                     m = mine.stop - mine.start
                     loss = F.cross_entropy(logits[:m].float(), whole[mine], weight=weights, reduction="sum") \
                         / weights[whole].sum()
-                    if pairs[1]:
-                        loss = loss + grounding_loss(logits, m, pairs[0].to(device), cfg, of=pairs[1])
+                    pairs, of = asked  # this slice's pairs, and how many the whole batch has
+                    if of:
+                        loss = loss + grounding_loss(logits, m, pairs.to(device), cfg, of=of)
             optimiser_step(model, opt, scaler, loss, group)
             total += loss.item() * (len(target) if group is None else len(target[0]))
         if group is not None:

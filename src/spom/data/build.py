@@ -123,6 +123,14 @@ def previous_build(out: Path) -> dict | None:
         return None
 
 
+def continuing(build_options: dict, previous: dict, addable: tuple = ()) -> Callable[[dict | None], dict]:
+    """resumable_build's key for a build with these options over the `previous` one's: a larger
+    `episodes` extends a build, and the `addable` options may be added to one made without them
+    (a folder from before they existed); once recorded, they must match."""
+    keys = [k for k in {**build_options, **previous} if k != "episodes" and (k not in addable or previous.get(k))]
+    return lambda build: {k: (build or {}).get(k) for k in keys}
+
+
 def _same(build: dict | None) -> dict | None:
     return build
 

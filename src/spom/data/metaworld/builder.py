@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, heldout_task_episodes, plan_episodes,
-                             previous_build, resumable_build, rng)
+from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, continuing, heldout_task_episodes,
+                             plan_episodes, previous_build, resumable_build, rng)
 from spom.data.instructions import HELD_OUT_SENTENCES, INSTRUCTIONS, paraphrase, swap_task
 from spom.data.metaworld.failures import POLICY_FAILURES, Actor, degraded_rollout
 from spom.data.metaworld.scene import LEVELS, camera_effects, draw_orbit, draw_scene
@@ -153,14 +153,9 @@ def build_metaworld(out, episodes: int = 200, tasks=None, camera: str | list[str
             # the tasks training never saw: those of test-task, else the reliable ones left out
             "heldout_tasks": list(unseen) or [t for t in DEFAULT_HELDOUT_TASKS if t not in opts.tasks]}
 
-    def options(build: dict | None) -> dict:
-        """What must match to continue a build: a larger `episodes` extends it, and held-out
-        cameras or tasks and extra cameras may be added to one made without them (a demo folder
-        from before they existed)."""
-        addable = ("heldout_cameras", "heldout_tasks", "extra_cameras", "orbit_views", "heldout_paraphrases")
-        keys = [k for k in {**build_options, **previous} if k != "episodes" and (k not in addable or previous.get(k))]
-        return {k: (build or {}).get(k) for k in keys}
-
+    # held-out cameras, tasks and sentences, extra cameras and orbit views may be added later
+    options = continuing(build_options, previous, ("heldout_cameras", "heldout_tasks", "extra_cameras", "orbit_views",
+                                                   "heldout_paraphrases"))
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
                          "frames, randomize, held-out cameras, tasks or sentences, extra cameras or orbit views); use another --out folder or the original options",
                          key=options) as writer:

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, plan_episodes, previous_build,
-                             resumable_build, rng)
+from spom.data.build import (MAX_EPISODES, Plan, check_frames, check_int, continuing, plan_episodes,
+                             previous_build, resumable_build, rng)
 from spom.data.panda.failures import DROP_TASKS, Actor, degraded_rollout, modes_for
 from spom.data.instructions import paraphrase
 from spom.data.panda.instructions import HELD_OUT_SENTENCES, INSTRUCTIONS, swap_task
@@ -108,13 +108,7 @@ def build_panda(out, episodes: int = 200, tasks=None, camera: str | list[str] = 
     card = {"name": "SP-Panda", "source": "panda-gym",
             "build": {"episodes": max(episodes, previous.get("episodes", 0)), **build_options}}
 
-    def options(build: dict | None) -> dict:
-        """What must match to continue a build: a larger `episodes` extends it, and held-out
-        sentences may be added to one made without them."""
-        keys = [k for k in {**build_options, **previous} if k != "episodes"
-                and (k != "heldout_paraphrases" or previous.get(k))]
-        return {k: (build or {}).get(k) for k in keys}
-
+    options = continuing(build_options, previous, ("heldout_paraphrases",))  # held-out sentences may be added later
     with resumable_build(out, card, "holds episodes of another build (different recipe, seed, tasks, camera, size, "
                          "frames, held-out or extra cameras, held-out sentences); use another --out folder or the original options",
                          key=options) as writer:
