@@ -129,8 +129,8 @@ def test_plan_mix_and_splits():
 def test_task_lists_and_instructions():
     assert len(DEFAULT_TASKS) >= 20 and not set(DEFAULT_TASKS) & set(DEFAULT_HELDOUT_TASKS)
     assert "handle-press" not in DEFAULT_TASKS
-    for task in DEFAULT_TASKS + DEFAULT_HELDOUT_TASKS:
-        sentences = INSTRUCTIONS[task]
+    assert set(DEFAULT_TASKS + DEFAULT_HELDOUT_TASKS) <= set(INSTRUCTIONS)
+    for task, sentences in INSTRUCTIONS.items():  # every task a --tasks may name
         assert len(set(sentences)) >= 3
         assert all(s == s.lower().strip() and s.replace(" ", "").isalpha() for s in sentences)
     for a, b in ANTONYMS.items():
