@@ -225,7 +225,7 @@ def test_paraphrase_consistency_asks_again_in_another_sentence_and_pulls_the_ans
     from conftest import tiny_preset
     from spom.experiment import load_tables, resolve_representation
     from spom.distributed import Group
-    from spom.train import epoch_batches, fit, paraphrase_candidates, predict_logits, swap_candidates
+    from spom.train import epoch_batches, fit, paraphrase_candidates, predict_logits, success_margin, swap_candidates
 
     ds = _grounded_dataset(tmp_path / "data", paraphrased=True)
     preset = resolve_representation(tiny_preset(epochs=12), ds)
@@ -263,8 +263,7 @@ def test_paraphrase_consistency_asks_again_in_another_sentence_and_pulls_the_ans
     def disagreement(weight):
         model, _ = fit(preset.decoder, dataclasses.replace(cfg, paraphrase_weight=weight), train, valid, tasks,
                        progress=False)
-        margin = [(lambda z: z[:, 1] - z[:, 0])(predict_logits(model, valid, rows=rows, instr=instr))
-                  for instr in (first, second)]
+        margin = [success_margin(predict_logits(model, valid, rows=rows, instr=instr)) for instr in (first, second)]
         return float((margin[0] - margin[1]).abs().mean())
 
     assert disagreement(1.0) < disagreement(0.0)

@@ -160,8 +160,10 @@ def swap_candidates(table: FeatureTable, tasks: list[str | None], k: int = 3) ->
 def success_instructions(table: FeatureTable, tasks: list[str | None]) -> dict[str | None, set[int]]:
     """Each task's instructions that a success of it is asked with (none without labels)."""
     good_for: dict[str | None, set[int]] = {}
+    if table.labels is None:
+        return good_for
     for i, task in enumerate(tasks):
-        if table.labels is not None and int(table.labels[i]) == 1:
+        if int(table.labels[i]) == 1:
             good_for.setdefault(task, set()).add(int(table.instr_idx[i]))
     return good_for
 
@@ -288,11 +290,17 @@ def image_rows(n: int, pairs: torch.Tensor) -> torch.Tensor | None:
     return torch.cat([torch.arange(n), pairs]) if len(pairs) else None
 
 
+def success_margin(logits: torch.Tensor) -> torch.Tensor:
+    """z_success − z_failure of each row, in fp32: what the grounding hinge and paraphrase
+    consistency compare."""
+    return (logits[:, 1] - logits[:, 0]).float()
+
+
 def paraphrase_loss(logits: torch.Tensor, first: int, rows: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
     """The squared difference of each row's success margin (rows[k]) and its paraphrase's (row
-    first + k, the last rows): their mean, times the weight."""
-    s = (logits[:, 1] - logits[:, 0]).float()
-    return cfg.paraphrase_weight * (s[rows] - s[first:]).pow(2).mean()
+    first + k): their mean, times the weight."""
+    s = success_margin(logits)
+    return cfg.paraphrase_weight * (s[rows] - s[first:first + len(rows)]).pow(2).mean()
 
 
 def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: TrainConfig,
@@ -300,8 +308,8 @@ def grounding_loss(logits: torch.Tensor, n: int, pairs: torch.Tensor, cfg: Train
     """The hinge on the success margins of each true success (row pairs[k]) and of itself
     asked with a swapped instruction (row n + k): their mean, or with `of` (a process's share of
     a batch's pairs) their sum over all `of` pairs of the batch."""
-    s = (logits[:, 1] - logits[:, 0]).float()
-    hinge = F.relu(cfg.grounding_margin - (s[pairs] - s[n:]))
+    s = success_margin(logits)
+    hinge = F.relu(cfg.grounding_margin - (s[pairs] - s[n:n + len(pairs)]))
     return cfg.grounding_weight * (hinge.mean() if of is None else hinge.sum() / of)
 
 
@@ -375,7 +383,7 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
                     pairs, para = asked[:grounded], asked[grounded:]
                     loss = F.cross_entropy(logits[:n].float(), target.to(device), weight=weights)
                     if len(pairs):
-                        loss = loss + grounding_loss(logits[:n + len(pairs)], n, pairs.to(device), cfg)
+                        loss = loss + grounding_loss(logits, n, pairs.to(device), cfg)
                     if len(para):
                         loss = loss + paraphrase_loss(logits, n + len(pairs), para.to(device), cfg)
                 else:  # the whole batch's loss: this slice's weighted sum over all weights, its pairs' over all pairs
