@@ -119,7 +119,7 @@ def test_set_changes_any_field_and_the_old_flags_are_aliases(synthetic_dataset, 
                                                'representation.sr=["efficientnet-lite0:grid"]', "train.unfreeze=[]"])
     assert (p.decoder.d_model, p.train.lr, p.decoder.attention, p.representation.sr) == \
         (64, 1e-3, "self", ["efficientnet-lite0:grid"])
-    assert p.decoder.n_heads == 4 and p.train.epochs == 30  # the rest from the preset
+    assert p.decoder.n_heads == 4 and p.train.epochs == 60  # the rest from the preset
     code, out, err = run(capsys, "train", "--data", synthetic_dataset, "--out", tmp_path / "run", "--cache",
                          tmp_path / "cache", "--set", "decoder.d_model=32", "--set", "decoder.n_heads=2",
                          "--set", "decoder.ff=64", "--set", "train.batch_size=8", "--epochs", "1",

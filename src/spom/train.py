@@ -33,7 +33,7 @@ class TrainConfig:
     """The defaults are the offline preset's (presets/offline.toml); presets/paper.toml holds the
     public code's (Adam 1e-6, coupled L2 0.1, batch 32, 150 epochs)."""
 
-    epochs: int = 30
+    epochs: int = 60
     batch_size: int = 32
     optimizer: str = "adamw"  # "adam": coupled L2, as the public code's Adam(weight_decay=0.1); "adamw": decoupled
     lr: float = 3e-4

@@ -39,9 +39,10 @@ class RepresentationConfig:
     ar: list[str] = field(default_factory=list)  # no CLIP-like weights ship on PyPI (docs/backbones.md)
     nr: list[str] = field(default_factory=lambda: ["minilm-l6:pooled"])
     language: list[str] = field(default_factory=lambda: ["minilm-l6:tokens", "minilm-l6:pooled"])
-    # k×k average pooling of grid sources (14×14 → 7×7 at k=2): the decoder's cost grows with
-    # tokens squared, and 2 CPU cores cannot afford 196 grid tokens per image.
-    grid_pool: int = 2
+    # k×k average pooling of grid sources (14×14 → 2×2 at k=7): the decoder's cost grows with
+    # tokens squared, and 5 tokens an image rank as well as 50 (7×7, k=2) on every held-out split
+    # at 0.3× the training step (README "A coarser grid").
+    grid_pool: int = 7
     narrator: str | None = None
 
     def __post_init__(self):
