@@ -150,7 +150,7 @@ def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, 
             "import spom.data.panda.builder as b\n"
             "make = b._EpisodeMaker.make\n"
             "def slow(self, plan):\n"  # episodes take long enough to be interrupted mid-build
-            "    time.sleep(0.3)\n"
+            "    time.sleep(1.0)\n"  # 0.3 s let a loaded machine's build end before the signal
             "    return make(self, plan)\n"
             "b._EpisodeMaker.make = slow\n")
     interrupt_build(tmp_path, out, f"b.build_panda({str(out)!r}, workers={workers}, **{ARGS!r})", sig, slow)
