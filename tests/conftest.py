@@ -143,6 +143,19 @@ def check_held_out_sentences(ds, sentences: dict) -> None:
     assert not {e.instruction for s in ("train", "valid", "test") for e in ds.split(s)} & set(sentences.values())
 
 
+def slow_episodes(module: str, seconds: float = 1.0) -> str:
+    """An interrupt_build prelude that makes each episode of `module`'s builder take `seconds`
+    longer, so the signal comes mid-build even on a quiet machine (two workers once wrote all 8
+    Meta-World episodes before it)."""
+    return ("import time\n"
+            f"import {module} as b\n"
+            "make = b._EpisodeMaker.make\n"
+            "def slow(self, plan):\n"
+            f"    time.sleep({seconds})\n"
+            "    return make(self, plan)\n"
+            "b._EpisodeMaker.make = slow\n")
+
+
 def interrupt_build(tmp_path, out, call: str, sig, prelude: str = "") -> None:
     """Run `call` (a builder call writing to `out`) as a script in its own process group, so
     SIGINT reaches its workers too, as Ctrl-C in a terminal does; send `sig` once two episode

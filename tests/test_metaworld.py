@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from conftest import check_held_out_sentences, interrupt_build
+from conftest import check_held_out_sentences, interrupt_build, slow_episodes
 
 from spom.data import read_dataset
 from spom.data.instructions import ANTONYMS, INSTRUCTIONS, swap_task
@@ -90,7 +90,7 @@ def test_card_written_with_build_options(built):
 def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, sig):
     out = tmp_path / "interrupted"
     interrupt_build(tmp_path, out, f"build_metaworld({str(out)!r}, workers={workers}, **{ARGS!r})", sig,
-                    "from spom.data.metaworld import build_metaworld\n")
+                    "from spom.data.metaworld import build_metaworld\n" + slow_episodes("spom.data.metaworld.builder"))
     build_metaworld(out, workers=1, **ARGS)
     assert files(out) == files(built)
 

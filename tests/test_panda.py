@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from conftest import check_held_out_sentences, interrupt_build
+from conftest import check_held_out_sentences, interrupt_build, slow_episodes
 
 pytest.importorskip("pybullet")
 pytest.importorskip("panda_gym")
@@ -146,14 +146,8 @@ def test_held_out_cameras_see_every_test_episode_and_nothing_else(built):
 @pytest.mark.parametrize("workers, sig", [(1, signal.SIGKILL), (2, signal.SIGINT)])
 def test_interrupted_build_resumes_to_the_same_result(built, tmp_path, workers, sig):
     out = tmp_path / "interrupted"
-    slow = ("import time\n"
-            "import spom.data.panda.builder as b\n"
-            "make = b._EpisodeMaker.make\n"
-            "def slow(self, plan):\n"  # episodes take long enough to be interrupted mid-build
-            "    time.sleep(1.0)\n"  # 0.3 s let a loaded machine's build end before the signal
-            "    return make(self, plan)\n"
-            "b._EpisodeMaker.make = slow\n")
-    interrupt_build(tmp_path, out, f"b.build_panda({str(out)!r}, workers={workers}, **{ARGS!r})", sig, slow)
+    interrupt_build(tmp_path, out, f"b.build_panda({str(out)!r}, workers={workers}, **{ARGS!r})", sig,
+                    slow_episodes("spom.data.panda.builder"))
     build_panda(out, workers=1, **ARGS)
     assert files(out) == files(built)
 

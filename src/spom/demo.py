@@ -23,21 +23,20 @@ from spom.metrics import format_mean_std, format_paired
 from spom.operating import describe_realised
 from spom.presets import get_preset
 
-# 2,000 rather than 1,200: test +1.7 and instruction swaps +8 at 1,600, test +1.6 more at 2,000
-# (README "More episodes at the coarse grid")
-DEMO_EPISODES = 2000
+# 1,600 rather than 1,200: test +1.7, instruction swaps +8 (README "More episodes at the coarse grid")
+DEMO_EPISODES = 1600
 DEMO_SEEDS = (0, 1, 2)
 DEMO_HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes from cameras training never sees
 # Each training rollout is also seen from one camera drawn around the table (never near the
-# held-out ones): 26-30 points on unseen cameras (README). Two views of 1,400 rollouts: 24
-# epochs do what 30 do there (6 seeds each), the steps of 40 on 1,200 episodes.
+# held-out ones): 26-30 points on unseen cameras (README). Two views of 1,120 rollouts: 30
+# epochs do what 40 do there (6 seeds each), the steps of 40 on 1,200 episodes.
 DEMO_ORBIT_VIEWS = 1
-DEMO_EPOCHS = 24
+DEMO_EPOCHS = 30
 # The sanity models (what the after image alone and the instruction alone give) train on each
 # rollout's own view: an orbit copy adds nothing to the instruction alone, and the two views
 # would double a third of the demo's training time.
 SANITY = ("after_only", "instruction_only")
-PANDA_SHARE = 8  # test-platform: one SP-Panda rollout per 8 SP-MW episodes (250 for the demo's 2,000)
+PANDA_SHARE = 8  # test-platform: one SP-Panda rollout per 8 SP-MW episodes (200 for the demo's 1,600)
 
 
 def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = None, device="auto",
