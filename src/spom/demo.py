@@ -28,7 +28,7 @@ DEMO_EPISODES = 1600
 DEMO_SEEDS = (0, 1, 2)
 DEMO_HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes from cameras training never sees
 # Each training rollout is also seen from one camera drawn around the table (never near the
-# held-out ones): 26-30 points on unseen cameras (README). Two views of 1,120 rollouts: 30
+# held-out ones): 26-30 points on unseen cameras (README). Two views of 1,122 rollouts: 30
 # epochs do what 40 do there (6 seeds each), the steps of 40 on 1,200 episodes.
 DEMO_ORBIT_VIEWS = 1
 DEMO_EPOCHS = 30
