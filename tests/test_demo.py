@@ -1,7 +1,10 @@
 """The main job end to end on real Meta-World rollouts (a handful of episodes)."""
 
 import json
+import subprocess
+import sys
 
+from spom import demo_recipe as recipe
 from spom.cli import main
 from spom.data.layout import read_dataset
 from spom.data.metaworld import DEFAULT_HELDOUT_TASKS
@@ -61,3 +64,16 @@ def test_demo_end_to_end(tmp_path, capsys):
     # A rerun reuses the dataset and the cached features.
     assert main(["demo", "--out", str(out), "--episodes", "20", "--seeds", "0", "--epochs", "1"]) == 0
     assert "0 computed" in capsys.readouterr().out
+
+
+def test_demo_help_states_the_recipe_without_loading_torch():
+    # the defaults printed are the ones run_demo uses, and asking for them starts no model stack
+    code = ("import sys; from spom.cli import main\n"
+            "try:\n    main(['demo', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print('torch loaded' if 'torch' in sys.modules else 'torch not loaded')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "torch not loaded" in out
+    flat = " ".join(out.split())
+    assert f"(default: {recipe.EPISODES})" in flat
+    assert f"(default: {recipe.EPOCHS}," in flat
+    assert "(default: " + " ".join(map(str, recipe.SEEDS)) + ")" in flat

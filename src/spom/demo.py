@@ -16,27 +16,13 @@ from pathlib import Path
 
 import torch
 
+from spom import demo_recipe as recipe
 from spom.atomic import atomic_write_json
 from spom.data.layout import read_dataset
 from spom.evaluate import swap_accuracy
 from spom.metrics import format_mean_std, format_paired
 from spom.operating import describe_realised
 from spom.presets import get_preset
-
-# 1,600 rather than 1,200: test +1.7, instruction swaps +8 (README "More episodes at the coarse grid")
-DEMO_EPISODES = 1600
-DEMO_SEEDS = (0, 1, 2)
-DEMO_HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes from cameras training never sees
-# Each training rollout is also seen from one camera drawn around the table (never near the
-# held-out ones): 26-30 points on unseen cameras (README). Two views of 1,122 rollouts: 30
-# epochs do what 40 do there (6 seeds each), the steps of 40 on 1,200 episodes.
-DEMO_ORBIT_VIEWS = 1
-DEMO_EPOCHS = 30
-# The sanity models (what the after image alone and the instruction alone give) train on each
-# rollout's own view: an orbit copy adds nothing to the instruction alone, and the two views
-# would double a third of the demo's training time.
-SANITY = ("after_only", "instruction_only")
-PANDA_SHARE = 8  # test-platform: one SP-Panda rollout per 8 SP-MW episodes (200 for the demo's 1,600)
 
 
 def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = None, device="auto",
@@ -49,26 +35,26 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     from spom.predict import Predictor
 
     out = Path(out)
-    seeds = tuple(seeds or DEMO_SEEDS)
+    seeds = tuple(seeds or recipe.SEEDS)
     t0 = time.time()
-    episodes = episodes or DEMO_EPISODES
-    mw = build_metaworld(out / "sp-mw", episodes=episodes, seed=0, heldout_cameras=DEMO_HELDOUT_CAMERAS,
-                         heldout_tasks=DEFAULT_HELDOUT_TASKS, orbit_views=DEMO_ORBIT_VIEWS,
+    episodes = episodes or recipe.EPISODES
+    mw = build_metaworld(out / "sp-mw", episodes=episodes, seed=0, heldout_cameras=recipe.HELDOUT_CAMERAS,
+                         heldout_tasks=DEFAULT_HELDOUT_TASKS, orbit_views=recipe.ORBIT_VIEWS,
                          heldout_paraphrases=True)
     # no videos: SP-Panda serves only as the zero-shot test (its videos would be 2/3 of its renders)
-    panda = build_panda(out / "sp-panda", episodes=max(10, episodes // PANDA_SHARE), seed=0, frames=0)
+    panda = build_panda(out / "sp-panda", episodes=max(10, episodes // recipe.PANDA_SHARE), seed=0, frames=0)
     # trained on SP-MW alone: every SP-Panda rollout is a zero-shot test (split test-platform)
     ds = read_dataset(mix_datasets([mw, panda], out / "data", test_platform="panda-gym", link=True,
                                     replace_stale=True), strict=True)
     t_data = time.time() - t0
     preset = get_preset("offline")
-    preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs or DEMO_EPOCHS))
+    preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs or recipe.EPOCHS))
     # On CPUs, the nine models train side by side, one thread each: these small models run no
     # faster on two threads than on one (benchmarks/bench_seeds.py), so two cores train two.
     parallel = resolve_device(device).type == "cpu" and torch.get_num_threads() > 1
     summary = train_run(ds, out, preset, seeds=seeds,
-                        variants=("contrastive", *SANITY), cache_dir=out / "cache",
-                        device=device, precision=precision, parallel_seeds=parallel, own_views=SANITY)
+                        variants=("contrastive", *recipe.SANITY), cache_dir=out / "cache",
+                        device=device, precision=precision, parallel_seeds=parallel, own_views=recipe.SANITY)
     counts = {e["name"]: e["train_episodes"] for e in summary["models"].values()}
     print("\ntraining episodes: " + ", ".join(f"{name} {n}" for name, n in counts.items())
           + " (the sanity models: each rollout from its own camera only)")
