@@ -151,6 +151,7 @@ def main():
     with tempfile.TemporaryDirectory(prefix="spom-bench-training-") as tmp:
         ds = read_dataset(synthetic_dataset(Path(tmp) / "data", counts))
         preset = resolve_representation(get_preset("offline"), ds)  # no narratives here: SR + language
+        epochs = preset.train.epochs  # a whole run of the preset, projected from one epoch
         train_cfg = dataclasses.replace(preset.train, epochs=1)
         encoders = BackbonePool(preset.representation)
         encoders.ids()  # load the backbones outside the timings
@@ -185,8 +186,8 @@ def main():
             ("recompute / cached (median ratio)", median(ratios)),
             ("cached epoch (samples/s)", n / median(t_cached)),
             ("noise: cached epoch max / min", max(t_cached) / min(t_cached)),
-            ("30-epoch preset: cached (min)", 30 * median(t_cached) / 60),
-            ("30-epoch preset: recompute (min)", 30 * median(t_recompute) / 60),
+            (f"{epochs}-epoch preset: cached (min)", epochs * median(t_cached) / 60),
+            (f"{epochs}-epoch preset: recompute (min)", epochs * median(t_recompute) / 60),
             ("paper decoder, cross: params (M)", dec["params"]["cross"] / 1e6),
             ("paper decoder, self: params (M)", dec["params"]["self"] / 1e6),
             (f"paper decoder, cross: step at batch {dec['batch']} (s)", dec["step_median_s"]["cross"]),
