@@ -11,7 +11,7 @@ EPISODES = 2000
 SEEDS = (0, 1, 2)
 HELDOUT_CAMERAS = ("corner2", "corner3")  # test-camera: the test episodes from cameras training never sees
 # Each training rollout is also seen from one camera drawn around the table (never near the
-# held-out ones): 26-30 points on unseen cameras (README). Two views of ~1,400 rollouts: 24
+# held-out ones): 26-30 points on unseen cameras (README). Two views of 1,400 rollouts: 24
 # epochs do what 30 do there (6 seeds each), the steps of 30 on 1,600 episodes.
 ORBIT_VIEWS = 1
 EPOCHS = 24
