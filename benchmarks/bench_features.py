@@ -3,10 +3,14 @@
     pipeline   encode_cached(JPEG paths, fresh FeatureCache): hash the file bytes, decode,
                normalise, forward, float16, write one cache entry per image
     bare       the network alone (bb.run: the folded copy encode uses) on the same images, already
-               preprocessed
+               preprocessed; on a CPU it runs CPU_CHUNK images at a time (backbones/efficientnet.py)
+    whole      the folded copy on the batch of 16 at once, no chunks (spom before chunking)
     unfolded   the network as loaded (bb.forward_batch, the fine-tuning path): what folding the
                batch norms into the convolutions and channels-last memory save
     all hits   encode_cached again on the same cache: every entry read back, no forward
+    one call   encode_cached on all the images at once (cold cache), batches read in line where
+               torch's threads hold every core (spom.threads.spare_core), and again with a
+               thread reading the next batch meanwhile regardless (spom before that rule)
 
 The machine is shared and its load swings within seconds, so the comparison is made batch by
 batch: for each batch of 16 images, bare, pipeline and all-hits run back to back; the overhead
@@ -27,8 +31,9 @@ import torch
 
 from _common import median, parse_args, percentile, photo_like, report, timed
 
+import spom.features.extract as extract
 from spom.backbones import create_backbone
-from spom.backbones.efficientnet import preprocess
+from spom.backbones.efficientnet import CPU_CHUNK, _forward, preprocess
 from spom.data.images import load_rgb, save_jpeg
 from spom.features.cache import FeatureCache, image_key
 from spom.features.extract import _to_store, encode_cached
@@ -58,22 +63,38 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
         with torch.inference_mode():
             bb.run(x[b:b + BATCH])
 
+    def whole(b):
+        with torch.inference_mode():
+            _forward(bb._folded, x[b:b + BATCH].to(memory_format=torch.channels_last), bb.grid_block)
+
     def unfolded(b):
         with torch.inference_mode():
             bb.forward_batch(x[b:b + BATCH])
 
-    bare(0), unfolded(0), bb.encode(decoded[:BATCH])  # warm-up: first calls build kernels, allocate
-    t_bare, t_unfolded, t_pipe, t_hits = [], [], [], []
+    def one_call(r, background):
+        spare = extract.spare_core
+        if background:
+            extract.spare_core = lambda device: True
+        try:
+            return timed(encode_cached, bb, paths, FeatureCache(tmp / f"one{r}-{background}"), BATCH, False)[0]
+        finally:
+            extract.spare_core = spare
+
+    bare(0), whole(0), unfolded(0), bb.encode(decoded[:BATCH])  # warm-up: first calls build kernels, allocate
+    t_bare, t_whole, t_unfolded, t_pipe, t_hits, t_inline, t_background = [], [], [], [], [], [], []
     for r in range(rounds):
         cache = FeatureCache(tmp / f"cache{r}")
         for b in range(0, n, BATCH):
             chunk = paths[b:b + BATCH]
             t_bare.append(timed(bare, b)[0])
+            t_whole.append(timed(whole, b)[0])
             t_unfolded.append(timed(unfolded, b)[0])
             t_pipe.append(timed(encode_cached, bb, chunk, cache, BATCH, False)[0])
             t_hits.append(timed(encode_cached, bb, chunk, cache, BATCH, False)[0])
         # the second pass reads back what the first wrote: counted as reused, not as hits
         assert cache.stats["misses"] == n and cache.stats["reused"] == n, cache.stats
+        t_inline.append(one_call(r, False))
+        t_background.append(one_call(r, True))
     ratios = [p / b for p, b in zip(t_pipe, t_bare)]
     speedups = [u / b for u, b in zip(t_unfolded, t_bare)]
 
@@ -84,7 +105,7 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
     steps = {
         "hash (sha256 of file)": lambda: [image_key(p) for p in paths],
         "decode JPEG (load_rgb)": lambda: [load_rgb(p) for p in paths],
-        "preprocess (normalise, NCHW)": lambda: [preprocess(decoded[b:b + BATCH], bb.size)
+        "preprocess (normalise, channels-last)": lambda: [preprocess(decoded[b:b + BATCH], bb.size)
                                                  for b in range(0, n, BATCH)],
         "cache write (npz, atomic)": lambda: [probe.put(bb.id, f"{i:064x}", arrays) for i in range(n)],
         "cache read (npz)": lambda: [probe.get(bb.id, f"{i:064x}") for i in range(n)],
@@ -95,8 +116,15 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
     rows = [("images (224×224 JPEG) × passes", f"{n} × {rounds}"),
             ("backbone load (s)", load_s),
             ("bare: folded network, run (images/s)", ips(t_bare)),
+            (f"  chunks of {CPU_CHUNK} on a CPU", "yes" if bb.device.type == "cpu" else "no (not a CPU)"),
+            ("whole: folded network, 16 at once (images/s)", ips(t_whole)),
+            ("whole / bare time (median ratio)", median([w / b for w, b in zip(t_whole, t_bare)])),
             ("unfolded network, forward_batch (images/s)", ips(t_unfolded)),
             ("unfolded / folded time (median ratio)", median(speedups)),
+            (f"one call, {n} images, {'reads in line' if not extract.spare_core(bb.device) else 'a reading thread'}"
+             " as chosen (images/s)", n / median(t_inline)),
+            (f"one call, {n} images, a reading thread regardless (images/s)", n / median(t_background)),
+            ("  regardless / as chosen time", median(t_background) / median(t_inline)),
             ("pipeline, cold cache (images/s)", ips(t_pipe)),
             ("pipeline, all cache hits (images/s)", ips(t_hits)),
             ("pipeline / bare time (median ratio)", median(ratios)),
@@ -106,7 +134,9 @@ def run(tmp: Path, n: int, rounds: int, quick: bool, started: float):
     rows += [(f"  step: {k} (ms/image)", v) for k, v in step_ms.items()]
     data = {"images": n, "passes": rounds, "batch_size": BATCH, "backbone": bb.id,
             "backbone_load_s": load_s,
-            "batch_s": {"bare": t_bare, "unfolded": t_unfolded, "pipeline_cold": t_pipe, "pipeline_hits": t_hits},
+            "batch_s": {"bare": t_bare, "whole": t_whole, "unfolded": t_unfolded, "pipeline_cold": t_pipe,
+                        "pipeline_hits": t_hits},
+            "one_call_s": {"as_chosen": t_inline, "reading_thread": t_background},
             "images_per_s": {"bare": ips(t_bare), "unfolded": ips(t_unfolded), "pipeline_cold": ips(t_pipe),
                              "pipeline_hits": ips(t_hits)},
             "pipeline_over_bare_median": median(ratios), "unfolded_over_folded_median": median(speedups),

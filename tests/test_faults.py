@@ -670,3 +670,18 @@ def test_atomic_writes_get_the_mode_a_plain_open_gives(tmp_path):
     with open(tmp_path / "plain", "w"):
         pass
     assert stat.S_IMODE(os.stat(tmp_path / "r.json").st_mode) == stat.S_IMODE(os.stat(tmp_path / "plain").st_mode)
+
+
+def test_a_write_removes_the_temp_files_of_dead_writers_of_that_file_only(tmp_path):
+    """A killed writer leaves `.NAME.<pid>.<random>.tmp`; the next write of NAME removes it, but not
+    a live writer's (this process), nor another file's, nor a name that only looks alike."""
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    names = {"dead": f".r.json.{dead}.ab_1.tmp", "live": f".r.json.{os.getpid()}.cd2.tmp",
+             "other file": f".q.json.{dead}.ab1.tmp", "not a pid": ".r.json.x1.ab1.tmp"}
+    for name in names.values():
+        (tmp_path / name).write_text("half")
+    atomic_write_bytes(tmp_path / "r.json", b"{}")
+    left = {p.name for p in tmp_path.iterdir()}
+    assert names["dead"] not in left
+    assert {names["live"], names["other file"], names["not a pid"], "r.json"} <= left

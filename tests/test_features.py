@@ -61,6 +61,26 @@ def test_efficientnet_grid_is_the_last_stride_16_map(variant):
     assert grid.shape[1] == 196
 
 
+def test_efficientnet_pixels_are_the_tf_lite_scaling_of_each_image_resized_to_224():
+    """(RGB − 127) / 128 per channel, N×3×224×224 (channels-last in memory, as the network runs);
+    an image of another size is resized first."""
+    import torch
+    from PIL import Image
+
+    from spom.backbones.efficientnet import preprocess
+
+    rng = np.random.default_rng(0)
+    square, odd = rng.integers(0, 256, (224, 224, 3), dtype=np.uint8), rng.integers(0, 256, (300, 200, 3), dtype=np.uint8)
+    x = preprocess([square, odd], 224)
+    assert x.shape == (2, 3, 224, 224) and x.dtype == torch.float32
+    assert x.is_contiguous(memory_format=torch.channels_last)
+    resized = np.asarray(Image.fromarray(odd).resize((224, 224), Image.BILINEAR))
+    for got, rgb in zip(x, (square, resized)):
+        want = (rgb.astype(np.float32) - 127.0) / 128.0
+        assert np.array_equal(got.permute(1, 2, 0).numpy(), want)
+    assert float(x.min()) >= -127 / 128 and float(x.max()) <= 1.0
+
+
 def test_a_larger_efficientnet_without_its_weights_package_names_it(monkeypatch):
     import sys
 
@@ -91,9 +111,12 @@ def test_frozen_features_come_from_the_network_as_it_is_now(device):
     weights change (loaded, or trained in place)."""
     import torch
 
+    from spom.backbones.efficientnet import CPU_CHUNK
+
     bb = create_backbone("efficientnet-lite0").to(device)
     rng = np.random.default_rng(0)
-    images = [rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for _ in range(3)]
+    # more than two of the CPU's chunks: their outputs come back whole and in order
+    images = [rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for _ in range(2 * CPU_CHUNK + 1)]
     pixels = bb.preprocess(images).to(device)
 
     def close_to_net(out):

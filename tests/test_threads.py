@@ -163,3 +163,14 @@ def test_spom_threads_sets_the_default_and_a_bad_value_is_one_line(monkeypatch):
             set_threads(None)
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_loading_thread_beside_torch_gets_a_core_only_where_one_is_free(restore_threads, monkeypatch):
+    """spare_core: torch on fewer threads than the cores, or on a GPU, leaves a core for a thread
+    that reads the next batch; torch on every core does not."""
+    monkeypatch.setattr(threads, "affinity_cores", lambda: 2)
+    torch.set_num_threads(2)
+    assert not threads.spare_core("cpu")
+    assert threads.spare_core("cuda")  # the GPU computes; the CPUs are free (no GPU needed to ask)
+    torch.set_num_threads(1)
+    assert threads.spare_core(torch.device("cpu"))

@@ -79,13 +79,20 @@ def _remove_orphans(path: Path) -> None:
     another process's write in progress is left alone. POSIX only (os.kill(pid, 0) probes)."""
     if os.name != "posix":
         return
-    orphan = re.compile(re.escape(f".{path.name}.") + r"(\d+)\.[a-z0-9_]+\.tmp")
+    prefix = f".{path.name}."  # then "<pid>.<mkstemp's random part>.tmp"
     with suppress(OSError), os.scandir(path.parent) as entries:
         for entry in entries:
-            m = orphan.fullmatch(entry.name)
+            if not (entry.name.startswith(prefix) and entry.name.endswith(".tmp")):
+                continue
+            m = _TEMP_TAIL.fullmatch(entry.name, len(prefix))
             if m and not _running(int(m.group(1))):
                 with suppress(OSError):
                     os.unlink(entry.path)
+
+
+# compiled once: a pattern made per file (re.escape of its name) misses re's cache, and cost
+# 0.7 ms a write, 9 s of a demo's 12,703 feature-cache writes
+_TEMP_TAIL = re.compile(r"(\d+)\.[a-z0-9_]+\.tmp")
 
 
 def _running(pid: int) -> bool:

@@ -49,8 +49,9 @@ def run_demo(out, episodes: int | None = None, seeds=None, epochs: int | None = 
     t_data = time.time() - t0
     preset = get_preset("offline")
     preset = dataclasses.replace(preset, train=dataclasses.replace(preset.train, epochs=epochs or recipe.EPOCHS))
-    # On CPUs, the nine models train side by side, one thread each: these small models run no
-    # faster on two threads than on one (benchmarks/bench_seeds.py), so two cores train two.
+    # On CPUs, the nine models train side by side, one thread each: as fast as one after another
+    # on all the threads (benchmarks/bench_seeds.py), and each model's bytes the same on any
+    # machine of as many cores.
     parallel = resolve_device(device).type == "cpu" and torch.get_num_threads() > 1
     summary = train_run(ds, out, preset, seeds=seeds,
                         variants=("contrastive", *recipe.SANITY), cache_dir=out / "cache",

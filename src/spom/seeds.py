@@ -1,7 +1,7 @@
 """The models of a run (each variant's seeds) trained one after another, or side by side (`spom
 train --parallel-seeds`): one worker process per CUDA device, or on CPUs one per thread the run
-has (--threads; each worker then runs torch on its share: one thread each on 2 cores, where a
-model's small matrices gain nothing from a second thread). A model is the same wherever it
+has (--threads; each worker then runs torch on its share: one thread each on 2 cores). A
+worker reads its next batch in line unless the workers leave a core free. A model is the same wherever it
 trains at the same thread count (fit is seeded); results come back in job order, each with the
 epoch records the run's log writes.
 
@@ -18,7 +18,7 @@ from typing import NamedTuple
 import torch
 
 from spom.errors import SpomError
-from spom.threads import set_threads
+from spom.threads import affinity_cores, set_threads
 from spom.train import fit
 
 
@@ -81,11 +81,13 @@ def trained(jobs: list[Job], cfg, valid, *, parallel: bool, device, pool=None,
 
     devices = workers_for(device, len(jobs))
     threads = max(1, torch.get_num_threads() // len(devices)) if device.type == "cpu" else torch.get_num_threads()
+    # a worker reads its next batch in a thread only where the workers leave a core free for it
+    prefetch = device.type != "cpu" or threads * len(devices) < affinity_cores()
     workers = ProcessPoolExecutor(len(devices), mp_context=mp.get_context("spawn"))
     try:
         futures = [workers.submit(_fit_in_worker, threads, str(devices[i % len(devices)]),
                                   (decoder, dataclasses.replace(cfg, seed=seed), train, valid, tasks, False),
-                                  {"desc": f"{desc} seed {seed}", "precision": precision})
+                                  {"desc": f"{desc} seed {seed}", "precision": precision, "prefetch": prefetch})
                    for i, (decoder, seed, desc, train, tasks) in enumerate(jobs)]
         for (decoder, seed, _, train, _), future in zip(jobs, futures):
             state, hist, records = future.result()

@@ -178,3 +178,13 @@ def set_threads(n: int | None = None) -> int:
     except RuntimeError:  # only settable once, before any inter-op work has started
         pass
     return n
+
+
+def spare_core(device) -> bool:
+    """Whether a thread beside torch's compute (reading the next batch) has a core of its own:
+    torch computes on a GPU, or on fewer threads than this process's cores. Where torch's
+    threads hold every core, such a thread only slows them: on 2 cores, EfficientNet features
+    took 11.5 ms an image with one and 7.7 ms without (benchmarks/bench_features.py)."""
+    import torch
+
+    return torch.device(device).type != "cpu" or torch.get_num_threads() < affinity_cores()

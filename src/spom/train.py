@@ -23,6 +23,7 @@ from spom.model.bert_weights import load_encoder
 from spom.model.repformer import DecoderConfig, LambdaRepformer
 from spom.representation.assemble import FeatureTable
 from spom.representation.pool import BackbonePool
+from spom.threads import spare_core
 
 OPTIMIZERS = ("adam", "adamw")
 SCHEDULES = ("constant", "cosine")
@@ -335,11 +336,13 @@ def set_schedule(opt, base: list[float], cfg: TrainConfig, progress: float) -> N
 def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: FeatureTable,
         train_tasks: list[str | None], progress: bool = True, desc: str = "train",
         pool: BackbonePool | None = None, device="cpu", precision: str = "fp32",
-        on_epoch=None, group=None) -> tuple[LambdaRepformer, dict]:
+        on_epoch=None, group=None, prefetch: bool | None = None) -> tuple[LambdaRepformer, dict]:
     """Train one model on `device` at `precision`; returns the best-validation-accuracy model
     and its history. With fine-tuned backbones, the tables hold their pixels and the pool
     supplies the backbones. on_epoch(record) is called after every epoch (metrics.jsonl).
-    group: this process's spom.distributed.Group when several train the model together."""
+    group: this process's spom.distributed.Group when several train the model together.
+    prefetch: read the next batch in a thread while this one trains (default: where a core is
+    free for that thread, spom.threads.spare_core)."""
     if cfg.paraphrase_weight > 0 and group is not None:
         raise SpomError("train.paraphrase_weight: not with several processes training one model yet (torchrun)")
     torch.manual_seed(cfg.seed)
@@ -373,7 +376,8 @@ def fit(decoder: DecoderConfig, cfg: TrainConfig, train: FeatureTable, valid: Fe
         batches = epoch_batches(train, cfg, rng, candidates, paraphrases)
         if group is not None:  # this process's slice of each batch (every slice non-empty)
             batches = [_process_share(b, group) for b in batches if len(b[1]) >= group.world]
-        for step, (((idx, _), target, asked, grounded), inputs) in enumerate(prefetched(batches, lambda b: train.batch(*b[0]))):
+        loaded = prefetched(batches, lambda b: train.batch(*b[0]), spare_core(device) if prefetch is None else prefetch)
+        for step, (((idx, _), target, asked, grounded), inputs) in enumerate(loaded):
             set_schedule(opt, base_lr, cfg, (epoch + step / len(batches)) / cfg.epochs)
             rows = image_rows(len(idx), asked if group is None else asked[0])
             with autocast(device, precision):

@@ -22,6 +22,13 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from spom.backbones.registry import TrainableImageBackbone, register
 from spom.errors import SpomError
 
+# On a CPU the network runs CPU_CHUNK images at a time, whatever the batch: the largest map of
+# one 224-px image (stage 2's expanded 96×112×112, fp32) is 4.8 MB, so six images' stay under
+# 32 MB, glibc malloc's ceiling for reusing freed heap memory. Above it each map is a fresh mmap
+# whose pages fault in one by one: a batch of 16 ran at 11.4 ms an image, chunks of 6 at 7.1
+# (2 threads, benchmarks/bench_features.py).
+CPU_CHUNK = 6
+
 # The last block at stride 16 (14×14 at 224 input): Lite0's stage 5 ends at block 10, the deeper
 # Lite1 and Lite2 (21 blocks) at block 14.
 GRID_BLOCK = {"efficientnet-lite0": 10, "efficientnet-lite1": 14, "efficientnet-lite2": 14}
@@ -44,14 +51,15 @@ def _weights_path(variant: str) -> str:
 
 
 def preprocess(images: list[np.ndarray], size: int) -> torch.Tensor:
-    """RGB uint8 → float in [-1, 1) at size×size, as the TF Lite models were trained (127/128)."""
-    out = np.empty((len(images), size, size, 3), dtype=np.float32)
-    for i, rgb in enumerate(images):
-        if rgb.shape[:2] != (size, size):
-            rgb = np.asarray(Image.fromarray(rgb).resize((size, size), Image.BILINEAR))
-        out[i] = rgb
-    out = (out - 127.0) / 128.0
-    return torch.from_numpy(out).permute(0, 3, 1, 2).contiguous()
+    """RGB uint8 → float in [-127/128, 1] at size×size, as the TF Lite models were trained:
+    N×3×size×size, in channels-last memory (the pixels' own layout, which the network runs on),
+    converted and scaled in place (each copy of a batch's floats cost more than the arithmetic)."""
+    rgb = np.empty((len(images), size, size, 3), dtype=np.uint8)
+    for i, image in enumerate(images):
+        if image.shape[:2] != (size, size):
+            image = np.asarray(Image.fromarray(image).resize((size, size), Image.BILINEAR))
+        rgb[i] = image
+    return torch.from_numpy(rgb).permute(0, 3, 1, 2).float().sub_(127.0).div_(128.0)
 
 
 class EfficientNetLite(TrainableImageBackbone):
@@ -81,7 +89,11 @@ class EfficientNetLite(TrainableImageBackbone):
         key = (id(self.net), self.device, tuple(p._version for p in self.net.parameters()))
         if getattr(self, "_folded_key", None) != key:
             self._folded, self._folded_key = folded(self.net), key
-        return _forward(self._folded, pixels.to(self.device, memory_format=torch.channels_last), self.grid_block)
+        pixels = pixels.to(self.device, memory_format=torch.channels_last)
+        if self.device.type != "cpu":
+            return _forward(self._folded, pixels, self.grid_block)
+        parts = [_forward(self._folded, chunk, self.grid_block) for chunk in pixels.split(CPU_CHUNK)]
+        return {name: torch.cat([part[name] for part in parts]) for name in parts[0]}
 
 
 def _forward(net, pixels: torch.Tensor, grid_block: int) -> dict[str, torch.Tensor]:

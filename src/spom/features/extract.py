@@ -2,7 +2,8 @@
 
 The backbone runs on its device (Backbone.to) at the chosen precision; while it encodes one
 batch, a background thread reads and decodes the next batch's images and runs the backbone's
-`prepare` (its preprocessing, where that is separate), so that work overlaps the compute. Features
+`prepare` (its preprocessing, where that is separate), so that work overlaps the compute, where
+a core is free for it (spom.threads.spare_core). Features
 come back to the CPU and are stored as float16.
 """
 
@@ -18,6 +19,7 @@ from spom.backbones import Backbone
 from spom.data.images import load_rgb
 from spom.device import autocast
 from spom.features.cache import FeatureCache, image_key, text_key
+from spom.threads import spare_core
 
 # Features are stored as float16 (half the disk and RAM); masks stay boolean.
 _STORE_DTYPE = np.float16
@@ -44,9 +46,14 @@ def stored_shapes(backbone: Backbone) -> dict[str, tuple]:
     return shapes
 
 
-def prefetched(chunks: list, load):
-    """(chunk, load(chunk)) in order, the next chunk loading in a thread meanwhile."""
+def prefetched(chunks: list, load, background: bool = True):
+    """(chunk, load(chunk)) in order; with `background`, the next chunk loading in a thread
+    meanwhile (worth it only where that thread has a core: spom.threads.spare_core)."""
     if not chunks:
+        return
+    if not background:
+        for chunk in chunks:
+            yield chunk, load(chunk)
         return
     with ThreadPoolExecutor(1, thread_name_prefix="spom-prefetch") as pool:
         upcoming = pool.submit(load, chunks[0])
@@ -103,7 +110,7 @@ def encode_cached(backbone: Backbone, items: list, cache: FeatureCache | None,
 
     bar = tqdm(total=len(distinct) - len(found), desc=desc or f"features {backbone.id.split('@')[0]}",
                unit="item", disable=None if progress and chunks else True, leave=False)
-    for chunk, batch in prefetched(chunks, load):
+    for chunk, batch in prefetched(chunks, load, spare_core(backbone.device)):
         for (key, _), arrays in zip(chunk, run_prepared(backbone, batch, precision)):
             if key in found:  # computed again only for its batch's sake: the cached entry stays
                 continue

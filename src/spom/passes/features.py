@@ -28,6 +28,7 @@ from spom.features.cache import FeatureCache, image_key, text_key
 from spom.features.extract import cache_id, prefetched, run_prepared, stored_shapes
 from spom.passes.shard import chunked
 from spom.representation.config import split_source
+from spom.threads import spare_core
 
 IMAGE_BATCH = 16  # encode_cached's default batch, as train and eval extract
 TEXT_BATCH = 64  # as representation.assemble encodes texts
@@ -200,7 +201,8 @@ def features_pass(pool, chunks: list[list], cache: FeatureCache, universe=None, 
         backbone = pool.get(name)
         bid, shapes = cache_id(backbone, pool.precision), stored_shapes(backbone)
         c = counts.setdefault(name, Counts())
-        for _, (batches, found) in tqdm(prefetched(units, lambda u: read_images(cache, bid, shapes, u)),
+        for _, (batches, found) in tqdm(prefetched(units, lambda u: read_images(cache, bid, shapes, u),
+                                                   spare_core(backbone.device)),
                                         total=len(units), desc=f"features {name}", unit="chunk", disable=off):
             c.add(found).computed += encode_images(backbone, batches, cache, pool.precision)
     if plan.narrator:
