@@ -184,7 +184,7 @@ def spare_core(device) -> bool:
     """Whether a thread beside torch's compute (reading the next batch) has a core of its own:
     torch computes on a GPU, or on fewer threads than this process's cores. Where torch's
     threads hold every core, such a thread only slows them: on 2 cores, EfficientNet features
-    took 11.5 ms an image with one and 7.7 ms without (benchmarks/bench_features.py)."""
+    came at 97 images/s with one, 129 without (benchmarks/bench_features.py, one run)."""
     import torch
 
     return torch.device(device).type != "cpu" or torch.get_num_threads() < affinity_cores()

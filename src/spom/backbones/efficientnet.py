@@ -25,8 +25,8 @@ from spom.errors import SpomError
 # On a CPU the network runs CPU_CHUNK images at a time, whatever the batch: the largest map of
 # one 224-px image (stage 2's expanded 96×112×112, fp32) is 4.8 MB, so six images' stay under
 # 32 MB, glibc malloc's ceiling for reusing freed heap memory. Above it each map is a fresh mmap
-# whose pages fault in one by one: a batch of 16 ran at 11.4 ms an image, chunks of 6 at 7.1
-# (2 threads, benchmarks/bench_features.py).
+# whose pages fault in one by one: on 2 threads, 97 images/s for a batch of 16 at once, 141 in
+# chunks of 6 (benchmarks/bench_features.py, one run).
 CPU_CHUNK = 6
 
 # The last block at stride 16 (14×14 at 224 input): Lite0's stage 5 ends at block 10, the deeper
