@@ -174,3 +174,4 @@ def test_a_loading_thread_beside_torch_gets_a_core_only_where_one_is_free(restor
     assert threads.spare_core("cuda")  # the GPU computes; the CPUs are free (no GPU needed to ask)
     torch.set_num_threads(1)
     assert threads.spare_core(torch.device("cpu"))
+    assert not threads.spare_core("cpu", threads=2)  # two workers of one thread each hold both cores

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import torch
 
 from spom.errors import SpomError
-from spom.threads import affinity_cores, set_threads
+from spom.threads import set_threads, spare_core
 from spom.train import fit
 
 
@@ -82,7 +82,7 @@ def trained(jobs: list[Job], cfg, valid, *, parallel: bool, device, pool=None,
     devices = workers_for(device, len(jobs))
     threads = max(1, torch.get_num_threads() // len(devices)) if device.type == "cpu" else torch.get_num_threads()
     # a worker reads its next batch in a thread only where the workers leave a core free for it
-    prefetch = device.type != "cpu" or threads * len(devices) < affinity_cores()
+    prefetch = spare_core(device, threads * len(devices))
     workers = ProcessPoolExecutor(len(devices), mp_context=mp.get_context("spawn"))
     try:
         futures = [workers.submit(_fit_in_worker, threads, str(devices[i % len(devices)]),

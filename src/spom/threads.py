@@ -180,11 +180,15 @@ def set_threads(n: int | None = None) -> int:
     return n
 
 
-def spare_core(device) -> bool:
+def spare_core(device, threads: int | None = None) -> bool:
     """Whether a thread beside torch's compute (reading the next batch) has a core of its own:
-    torch computes on a GPU, or on fewer threads than this process's cores. Where torch's
-    threads hold every core, such a thread only slows them: on 2 cores, EfficientNet features
-    came at 97 images/s with one, 129 without (benchmarks/bench_features.py, one run)."""
+    torch computes on a GPU, or on fewer threads than this process's cores. `threads`: the
+    torch threads computing on those cores (default this process's own; several workers': their
+    sum). Where torch's threads hold every core, such a thread only slows them: on 2 cores,
+    EfficientNet features came at 97 images/s with one, 129 without (benchmarks/bench_features.py,
+    one run)."""
     import torch
 
-    return torch.device(device).type != "cpu" or torch.get_num_threads() < affinity_cores()
+    if threads is None:
+        threads = torch.get_num_threads()
+    return torch.device(device).type != "cpu" or threads < affinity_cores()
