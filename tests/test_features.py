@@ -61,6 +61,27 @@ def test_efficientnet_grid_is_the_last_stride_16_map(variant):
     assert grid.shape[1] == 196
 
 
+def test_lite0_stage3_is_lite0_with_its_grid_after_stage_3_under_its_own_cache_key(effnet):
+    """`efficientnet-lite0-stage3`: the same weights and pooled vector as Lite0, its grid the 40-channel
+    28×28 map that ends stage 3 (block 4), and another id, so its features never stand in for Lite0's."""
+    import torch
+
+    stage3 = create_backbone("efficientnet-lite0-stage3")
+    assert stage3.outputs == {"pooled": (1, 1280), "grid": (784, 40)}
+    assert stage3.id != effnet.id
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    ours, lite0 = stage3.encode([image]), effnet.encode([image])
+    assert torch.equal(ours["pooled"], lite0["pooled"])
+    net = effnet.net
+    with torch.no_grad():
+        x = net._swish(net._bn0(net._conv_stem(stage3.preprocess([image]))))
+        for block in net._blocks[:5]:
+            x = block(x)
+    assert tuple(x.shape[1:]) == (40, 28, 28) and list(net._blocks[5]._depthwise_conv.stride) == [2, 2]  # stage 4 halves it
+    assert torch.allclose(ours["grid"], x.flatten(2).transpose(1, 2), atol=1e-4)
+
+
 def test_efficientnet_pixels_are_the_tf_lite_scaling_of_each_image_resized_to_224():
     """(RGB − 127) / 128 per channel, N×3×224×224 (channels-last in memory, as the network runs);
     an image of another size is resized first."""

@@ -3,6 +3,9 @@
 Two outputs: `pooled`, the global average of the last feature map (1×1280), and `grid`, the
 14×14 stride-16 map after stage 5 (Lite0: 196×112): the counterpart of CLIP RN101's layer3 grid.
 Lite1 and Lite2 (deeper; Lite2 also wider) are the same interface on larger networks.
+`efficientnet-lite0-stage3` is Lite0 with its grid taken after stage 3 instead: the 28×28,
+stride-8 map (784×40), earlier and less specific to ImageNet's classes; the offline default
+(README "An earlier layer as the grid").
 
 Frozen features (`run`) go through a folded copy of the network (`folded`): the same function up
 to float rounding, 2-3× faster on a CPU (benchmarks/bench_features.py). Fine-tuning trains `net`
@@ -32,6 +35,7 @@ CPU_CHUNK = 6
 # The last block at stride 16 (14×14 at 224 input): Lite0's stage 5 ends at block 10, the deeper
 # Lite1 and Lite2 (21 blocks) at block 14.
 GRID_BLOCK = {"efficientnet-lite0": 10, "efficientnet-lite1": 14, "efficientnet-lite2": 14}
+STAGE3_BLOCK = 4  # Lite0's stage 3 (40 channels, stride 8: 28×28) ends at block 4
 
 
 def _weights_path(variant: str) -> str:
@@ -64,17 +68,17 @@ def preprocess(images: list[np.ndarray], size: int) -> torch.Tensor:
 
 class EfficientNetLite(TrainableImageBackbone):
 
-    def __init__(self, variant: str = "efficientnet-lite0", size: int = 224):
+    def __init__(self, variant: str = "efficientnet-lite0", size: int = 224, grid_block: int | None = None):
         from efficientnet_lite_pytorch import EfficientNet
 
-        self.size, self.grid_block = size, GRID_BLOCK[variant]
+        self.size, self.grid_block = size, GRID_BLOCK[variant] if grid_block is None else grid_block
         self.id = f"{variant}/imagenet@{size}-bilinear-m127s128-grid{self.grid_block}"
         net = EfficientNet.from_name(variant)
         state = torch.load(_weights_path(variant), map_location="cpu", weights_only=True)
         net.load_state_dict(state)
         self.net = net.eval()
         grid_ch = net._blocks[self.grid_block]._bn2.num_features
-        g = size // 16
+        g = _grid_side(net, self.grid_block, size)
         self.outputs = {"pooled": (1, net._bn1.num_features), "grid": (g * g, grid_ch)}
 
     def preprocess(self, batch: list[np.ndarray]) -> torch.Tensor:
@@ -94,6 +98,16 @@ class EfficientNetLite(TrainableImageBackbone):
             return _forward(self._folded, pixels, self.grid_block)
         parts = [_forward(self._folded, chunk, self.grid_block) for chunk in pixels.split(CPU_CHUNK)]
         return {name: torch.cat([part[name] for part in parts]) for name in parts[0]}
+
+
+def _grid_side(net, grid_block: int, size: int) -> int:
+    """The side of the map after block `grid_block`: each stride-2 layer (the stem's and the
+    blocks' depthwise convolutions, TF-"same" padded) halves it, rounding up."""
+    strides = [net._conv_stem.stride[0]] + [b._depthwise_conv.stride[0] for b in net._blocks[:grid_block + 1]]
+    side = size
+    for s in strides:
+        side = -(-side // s)
+    return side
 
 
 def _forward(net, pixels: torch.Tensor, grid_block: int) -> dict[str, torch.Tensor]:
@@ -137,3 +151,5 @@ def folded(net: nn.Module) -> nn.Module:
 # the same 14×14 grid, hence the same tokens for the decoder: only the network differs.
 for _variant in GRID_BLOCK:
     register(_variant)(lambda v=_variant: EfficientNetLite(v))
+# its own name (so its own id): caches and checkpoints of `efficientnet-lite0:grid` keep meaning stage 5
+register("efficientnet-lite0-stage3")(lambda: EfficientNetLite("efficientnet-lite0", grid_block=STAGE3_BLOCK))
