@@ -49,8 +49,9 @@ def finetune_steps(batch: int, rounds: int) -> dict:
 
     from spom.representation.layout import pixel_key, pooled_tokens
 
-    preset, name, g = get_preset("offline"), "efficientnet-lite0", torch.Generator().manual_seed(0)
+    preset, g = get_preset("offline"), torch.Generator().manual_seed(0)
     rep = preset.representation.without_nr()
+    name = rep.image_backbones()[0]
     bb = BackbonePool(rep).get(name)
 
     def shape_of(slot, source):
@@ -125,7 +126,7 @@ def grounding_steps(batch: int, pairs: int, rounds: int) -> dict:
     import torch
 
     preset, g = get_preset("offline"), torch.Generator().manual_seed(0)
-    image, text = {"efficientnet-lite0:pooled": (1, 1280), "efficientnet-lite0:grid": (49, 112)}, \
+    image, text = {"efficientnet-lite0-stage3:pooled": (1, 1280), "efficientnet-lite0-stage3:grid": (4, 40)}, \
         {"minilm-l6:tokens": (16, 384), "minilm-l6:pooled": (1, 384)}
     model = LambdaRepformer(preset.decoder, TokenLayout.from_shapes(image, text)).train()
     before, after = ({s: torch.randn(batch, *shape, generator=g) for s, shape in image.items()} for _ in range(2))

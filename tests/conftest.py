@@ -110,9 +110,9 @@ def trained_run(synthetic_dataset, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("run")
     cache = tmp_path_factory.mktemp("cache")
-    # 6 epochs: the offline preset's 2×2 grid takes twice the passes a 7×7 grid did (3 learnt
-    # this rule then; 3 leave it at chance now)
-    train_run(read_dataset(synthetic_dataset), out, tiny_preset(epochs=6), seeds=(0, 1), cache_dir=cache,
+    # 10 epochs: the offline preset's 2×2 grid of stage 3 learns this rule in 10 (test 8/8; 8:
+    # 7/8, 6: at chance), stage 5's 2×2 grid did in 6 and its 7×7 grid in 3
+    train_run(read_dataset(synthetic_dataset), out, tiny_preset(epochs=10), seeds=(0, 1), cache_dir=cache,
               progress=False)
     return out
 

@@ -235,7 +235,7 @@ def test_the_built_in_tables_load_and_sr_backbones_follows_the_preset():
     assert baselines[:8] == ["λ-Repformer", "instruction+after", "instruction only", "majority class",
                              "Xiao et al. style", "UNITER-style, 4 layers", "UNITER-style base", "UNITER-style large"]
     sr = [r.name for r in expand(load_table("sr-backbones"), "offline").rows]
-    assert sr == ["SR = efficientnet-lite0:pooled", "SR = efficientnet-lite0:grid", "SR = all of them"]
+    assert sr == ["SR = efficientnet-lite0-stage3:pooled", "SR = efficientnet-lite0-stage3:grid", "SR = all of them"]
 
 
 def test_the_output_is_never_written_into_the_dataset(bench, capsys):

@@ -27,7 +27,7 @@ def test_predict_json_as_a_subprocess(trained_run, test_episode):
 
     assert out["device"].startswith(str(resolve_device("auto").type)) and out["device"].endswith("fp32)")
     assert 0 <= out["p_success"] <= 1 and out["success"] == (out["p_success"] >= out["threshold"])
-    assert out["representations"]["SR"] == ["efficientnet-lite0:pooled", "efficientnet-lite0:grid"]
+    assert out["representations"]["SR"] == ["efficientnet-lite0-stage3:pooled", "efficientnet-lite0-stage3:grid"]
 
 
 def test_eval_writes_report_and_plots(trained_run, synthetic_dataset, tmp_path, capsys):

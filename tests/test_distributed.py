@@ -44,8 +44,9 @@ def test_two_processes_train_the_model_one_process_trains(synthetic_dataset, tmp
         assert a["temperature"] == pytest.approx(b["temperature"], rel=1e-6)
     losses = [[json.loads(line)["loss"] for line in (tmp_path / d / "metrics.jsonl").read_text().splitlines()]
               for d in ("one", "two")]
-    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
-    # Losses agree to ~1e-6 epoch by epoch; predictions to 5e-3: Adam steps parameters whose
+    assert losses[0] == pytest.approx(losses[1], rel=1e-4)
+    # Losses agree to ~1e-5 epoch by epoch (the all-reduce sums in another order; a gradient
+    # averaged wrongly moves them by 1e-2); predictions to 5e-3: Adam steps parameters whose
     # gradient is zero in exact arithmetic (the bias before BatchNorm, the attention pool's score
     # bias) by the sign of rounding noise, and in eval mode BatchNorm's running mean lags that drift.
     from spom.data.layout import read_dataset

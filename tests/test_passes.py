@@ -59,18 +59,18 @@ def test_features_fill_the_cache_so_train_computes_nothing(synthetic_dataset, tm
                          "--report", tmp_path / "features.json", "--device", "cpu")
     assert code == 0, err
     report = json.loads((tmp_path / "features.json").read_text())
-    assert report["episodes"] == 40 and set(report["backbones"]) == {"efficientnet-lite0", "minilm-l6"}
-    images = report["backbones"]["efficientnet-lite0"]
+    assert report["episodes"] == 40 and set(report["backbones"]) == {"efficientnet-lite0-stage3", "minilm-l6"}
+    images = report["backbones"]["efficientnet-lite0-stage3"]
     # a failure's after image is its before image: one entry for both (content-hashed)
     assert images["computed"] > 0 and images["cached"] == 0 and report["backbones"]["minilm-l6"]["computed"] == 4
     computed = images["computed"]
-    assert counts_line(out, "efficientnet-lite0") == f"efficientnet-lite0: {computed} computed, 0 already cached"
+    assert counts_line(out, "efficientnet-lite0-stage3") == f"efficientnet-lite0-stage3: {computed} computed, 0 already cached"
     written = entries(cache)
 
     code, out, err = run(capsys, "features", "--data", synthetic_dataset, "--cache", cache, "--frames",
                          "--device", "cpu")
     assert code == 0, err
-    assert counts_line(out, "efficientnet-lite0") == f"efficientnet-lite0: 0 computed, {computed} already cached"
+    assert counts_line(out, "efficientnet-lite0-stage3") == f"efficientnet-lite0-stage3: 0 computed, {computed} already cached"
 
     code, out, err = run(capsys, "train", "--data", synthetic_dataset, "--cache", cache, "--out", tmp_path / "run",
                          "--epochs", "1", *SMALL, "--device", "cpu")
@@ -83,7 +83,7 @@ def test_features_fill_the_cache_so_train_computes_nothing(synthetic_dataset, tm
     from spom.features.extract import cache_id, encode_cached
 
     eps = read_dataset(synthetic_dataset).split("valid")
-    bb = create_backbone("efficientnet-lite0")
+    bb = create_backbone("efficientnet-lite0-stage3")
     fresh = encode_cached(bb, [e.after for e in eps], None, progress=False)
     stored = FeatureCache(cache)
     for e, want in zip(eps, fresh):

@@ -41,7 +41,9 @@ def test_builtin_presets_load():
     small = get_preset("dinov2-small-siglip")
     assert small.decoder == get_preset("offline").decoder  # base = "offline"
     assert small.representation.ar == ["hf-siglip:google/siglip-base-patch16-224:pooled"]
-    assert get_preset("paper-offline").representation.sr == get_preset("offline").representation.sr
+    paper_offline = get_preset("paper-offline").representation
+    assert paper_offline.sr == ["efficientnet-lite0:pooled", "efficientnet-lite0:grid"] and paper_offline.grid_pool == 1
+    assert paper_offline.language == get_preset("offline").representation.language
 
 
 def test_preset_file_overrides_its_base_and_resolves_relative_paths(tmp_path):

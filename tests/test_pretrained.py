@@ -39,7 +39,7 @@ def test_save_pretrained_writes_config_weights_and_a_model_card(trained_run, tmp
     card = (ck / "README.md").read_text()
     config = json.loads((ck / "config.json").read_text())
     assert card.startswith("---\nlibrary_name: spom\nlicense: mit\n")
-    assert "| SR | efficientnet-lite0:pooled, efficientnet-lite0:grid |" in card
+    assert "| SR | efficientnet-lite0-stage3:pooled, efficientnet-lite0-stage3:grid |" in card
     assert f"| accuracy | {config['metrics']['test']['accuracy']:.4f} |" in card
     assert config["format_version"] == 2 and config["layout"]["image"][0]["slot"] == "sr"
     model = LambdaRepformer.from_pretrained(ck)

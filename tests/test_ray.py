@@ -37,7 +37,7 @@ def test_ray_label_writes_the_single_pass_bytes(cluster, trained_run, synthetic_
     assert code == 0, err
     assert (tmp_path / "ray.jsonl").read_bytes() == (tmp_path / "single.jsonl").read_bytes()
     assert entries(tmp_path / "ray") == entries(tmp_path / "single")  # every cache entry, byte for byte
-    for name in ("efficientnet-lite0", "minilm-l6"):
+    for name in ("efficientnet-lite0-stage3", "minilm-l6"):
         assert counts_line(on_ray, name) == counts_line(single, name)
 
 
@@ -57,7 +57,7 @@ def test_ray_features_driver_killed_then_rerun(cluster, tmp_path, capsys):
     features = ["features", "--data", data, "--batch", "2", "--device", "cpu"]
     code, out, err = run(capsys, *features, "--cache", tmp_path / "ref")
     assert code == 0, err
-    total = int(counts_line(out, "efficientnet-lite0").split(": ")[1].split()[0]) + 4  # + the 4 instructions
+    total = int(counts_line(out, "efficientnet-lite0-stage3").split(": ")[1].split()[0]) + 4  # + the 4 instructions
 
     cache = tmp_path / "cache"
     _kill_when(_spom(*features, "--cache", cache, "--ray", cluster), lambda: n_entries(cache) >= 16,
@@ -68,7 +68,7 @@ def test_ray_features_driver_killed_then_rerun(cluster, tmp_path, capsys):
 
     code, out, err = run(capsys, *features, "--cache", cache, "--ray")
     assert code == 0, err
-    got = {name: counts_line(out, name).split(": ")[1] for name in ("efficientnet-lite0", "minilm-l6")}
+    got = {name: counts_line(out, name).split(": ")[1] for name in ("efficientnet-lite0-stage3", "minilm-l6")}
     computed = sum(int(line.split()[0]) for line in got.values())
     cached = sum(int(line.split(", ")[1].split()[0]) for line in got.values())
     assert (computed, cached) == (total - written, written), out  # nothing written is computed again

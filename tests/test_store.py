@@ -45,7 +45,7 @@ def test_stored_table_gives_the_model_the_same_inputs(synthetic_dataset, tmp_pat
             assert torch.equal(got, want)
     # pooled grids (offline preset: 2×2) are not float16 values: stored as float32, exactly
     dtypes = {k: a._np.name for k, a in train_d.before.items()}
-    assert dtypes == {"efficientnet-lite0:pooled": "float16", "efficientnet-lite0:grid": "float32"}
+    assert dtypes == {"efficientnet-lite0-stage3:pooled": "float16", "efficientnet-lite0-stage3:grid": "float32"}
 
 
 @pytest.mark.parametrize("device", available_devices())

@@ -35,14 +35,14 @@ def is_source(value) -> bool:
 
 @dataclass
 class RepresentationConfig:
-    sr: list[str] = field(default_factory=lambda: ["efficientnet-lite0:pooled", "efficientnet-lite0:grid"])
+    sr: list[str] = field(default_factory=lambda: ["efficientnet-lite0-stage3:pooled", "efficientnet-lite0-stage3:grid"])
     ar: list[str] = field(default_factory=list)  # no CLIP-like weights ship on PyPI (docs/backbones.md)
     nr: list[str] = field(default_factory=lambda: ["minilm-l6:pooled"])
     language: list[str] = field(default_factory=lambda: ["minilm-l6:tokens", "minilm-l6:pooled"])
-    # k×k average pooling of grid sources (14×14 → 2×2 at k=7): the decoder's cost grows with
-    # tokens squared, and 5 tokens an image rank as well as 50 (7×7, k=2) on every held-out split
-    # at 0.3× the training step (README "A coarser grid").
-    grid_pool: int = 7
+    # k×k average pooling of grid sources (stage 3's 28×28 → 2×2 at k=14; a 14×14 grid at k=7):
+    # the decoder's cost grows with tokens squared, and 5 tokens an image rank as well as 50 (7×7)
+    # on every held-out split at 0.3× the training step (README "A coarser grid").
+    grid_pool: int = 14
     narrator: str | None = None
 
     def __post_init__(self):
