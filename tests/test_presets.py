@@ -46,6 +46,18 @@ def test_builtin_presets_load():
     assert paper_offline.language == get_preset("offline").representation.language
 
 
+def test_new_camera_preset_trains_on_stage_3s_4x4_grid_without_the_pooled_vector(synthetic_dataset, tmp_path, capsys):
+    offline, new_camera = get_preset("offline"), get_preset("offline-new-camera")
+    assert new_camera.decoder == offline.decoder and new_camera.train == offline.train  # only what the image gives
+    code, out, err = run(capsys, "train", "--data", synthetic_dataset, "--out", tmp_path / "run", "--cache",
+                         tmp_path / "cache", "--preset", "offline-new-camera", "--epochs", "1")
+    assert code == 0, err
+    assert '"SR": ["efficientnet-lite0-stage3:grid"]' in out  # what the model really used, said so
+    layout = json.loads((tmp_path / "run/checkpoint/config.json").read_text())["layout"]
+    assert [(s["source"], s["tokens"], s["dim"]) for s in layout["image"]] == \
+        [("efficientnet-lite0-stage3:grid", 16, 40)]  # 28×28×40 pooled 7×7: 4×4 tokens, no 1280-d vector
+
+
 def test_preset_file_overrides_its_base_and_resolves_relative_paths(tmp_path):
     f = tmp_path / "presets" / "mine.toml"
     f.parent.mkdir()
@@ -254,3 +266,13 @@ def test_paper_preset_without_weights_is_one_line_exit_2(synthetic_dataset, tmp_
     assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
     assert r.stderr.startswith("spom: error: ViT model 'google/vit-base-patch16-224-in21k' could not be loaded")
     assert "HF_HOME" in r.stderr and "local folder" in r.stderr
+
+
+def test_train_help_names_every_builtin_preset(capsys):
+    from spom.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = "".join(capsys.readouterr().out.split())  # wherever argparse wraps the lines
+    for name in preset_names():
+        assert name in text

@@ -46,7 +46,8 @@ def register(sub) -> None:
 
 def preset_args(q) -> None:
     q.add_argument("--preset", default="offline",
-                   help="a built-in preset (offline, paper, paper-offline, dinov2-small-siglip) or a .toml file "
+                   help="a built-in preset (offline, offline-new-camera, paper, paper-offline, dinov2-small-siglip, "
+                        "uniter-base, uniter-large: README 'Presets') or a .toml file "
                         "(default: %(default)s)")
     q.add_argument("--set", dest="settings", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="change one config field, e.g. --set decoder.d_model=256 --set train.lr=1e-4 (repeatable)")
