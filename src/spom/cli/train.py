@@ -45,6 +45,8 @@ def register(sub) -> None:
 
 
 def preset_args(q) -> None:
+    # The names written out, not spom.presets.preset_names(): that module imports torch, and --help
+    # stays torch-free. tests/test_presets.py checks the list against the preset files.
     q.add_argument("--preset", default="offline",
                    help="a built-in preset (offline, offline-new-camera, paper, paper-offline, dinov2-small-siglip, "
                         "uniter-base, uniter-large: README 'Presets') or a .toml file "
